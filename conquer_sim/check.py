@@ -1,0 +1,122 @@
+"""`conquer check-env`: build a task's scene, hold the default pose, and report whether the physics is sane and fast.
+
+Also the physics-only benchmark's core (`benchmarks/physics_throughput.py` calls `hold_pose`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+import warp as wp
+
+from .scene import Scene, SolverSettings, build_scene
+from .sim import Simulator
+from .tasks import TaskSpec
+
+
+def terrain_height_at(scene: Scene, xy: torch.Tensor) -> torch.Tensor:
+    """Terrain height (m) under world points `xy` (..., 2): 0 on flat, bilinear in the rough grid."""
+    if scene.terrain_heights is None:
+        return torch.zeros(xy.shape[:-1], device=xy.device)
+    grid = getattr(scene, "_height_grid_t", None)
+    if grid is None or grid.device != xy.device:
+        grid = torch.as_tensor(scene.terrain_heights, device=xy.device)
+        scene._height_grid_t = grid
+    n = grid.shape[0]
+    res = 2 * scene.terrain_extent / (n - 1)
+    u = ((xy + scene.terrain_extent) / res).clamp(0, n - 1 - 1e-4)
+    i0 = u.floor().long()
+    f = u - i0
+    ix, iy = i0[..., 0], i0[..., 1]
+    fx, fy = f[..., 0], f[..., 1]
+    h00, h10 = grid[ix, iy], grid[ix + 1, iy]
+    h01, h11 = grid[ix, iy + 1], grid[ix + 1, iy + 1]
+    return (h00 * (1 - fx) + h10 * fx) * (1 - fy) + (h01 * (1 - fx) + h11 * fx) * fy
+
+
+def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settings: SolverSettings | None = None,
+              use_cuda_graph: bool = True, object_force: tuple[float, float] | None = None) -> dict:
+    """Hold the default pose (go2: PD targets = default pose; point: zero velocity) for `seconds` and measure.
+
+    `object_force` (N, world x/y) pushes every object for the first half of the run, to check it moves and stops.
+    Returns a JSON-able report; timings exclude the first (compiling) control step.
+    """
+    t0 = time.perf_counter()
+    scene = build_scene(spec, num_envs, device=device, settings=settings)
+    build_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sim = Simulator(scene, use_cuda_graph=use_cuda_graph, external_wrenches=object_force is not None)
+    init_s = time.perf_counter() - t0
+    dev = sim.view(sim.state_0.body_q).device
+    base_ids = torch.as_tensor(scene.robot_base_ids, device=dev)
+    obj_ids = torch.as_tensor(scene.object_body_ids, device=dev)
+    body_q = sim.view(sim.state_0.body_q)
+    obj_start = body_q[obj_ids, :2].clone()
+
+    steps = max(1, int(round(seconds / spec.control_dt)))
+    h_min = torch.full((), math.inf, device=dev)
+    h_max = torch.full((), -math.inf, device=dev)
+    h_sum = torch.zeros((), device=dev)
+    nan_resets = torch.zeros((), dtype=torch.long, device=dev)
+    overflow_steps = torch.zeros((), dtype=torch.long, device=dev)
+    overflow = sim.view(sim.overflow_bits)
+
+    wrench = sim.view(sim.body_wrench) if object_force is not None else None
+
+    def one_step(k: int):
+        if wrench is not None:
+            on = float(k < steps // 2)
+            wrench[obj_ids, 0], wrench[obj_ids, 1] = on * object_force[0], on * object_force[1]
+        sim.step()
+
+    t0 = time.perf_counter()
+    one_step(0)
+    wp.synchronize_device(sim.device)
+    first_step_s = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    for k in range(1, steps):
+        one_step(k)
+        bad = sim.nonfinite_worlds()
+        nan_resets += bad.sum()
+        overflow_steps += (overflow != 0).sum()
+        if k % 10 == 0:
+            base = body_q[base_ids]  # (E, n, 7)
+            h = base[..., 2] - terrain_height_at(scene, base[..., :2])
+            h = torch.where(bad[:, None], torch.nan, h)
+            h_min = torch.minimum(h_min, h.nan_to_num(math.inf).min())
+            h_max = torch.maximum(h_max, h.nan_to_num(-math.inf).max())
+            h_sum += h.nan_to_num(0.0).mean()
+        if k % 50 == 0:
+            sim.reset_worlds(bad)  # no host sync: an all-false mask resets nothing
+    wp.synchronize_device(sim.device)
+    loop_s = time.perf_counter() - t0
+    samples = max(1, (steps - 1) // 10)
+    obj_end = body_q[obj_ids, :2]
+    disp = (obj_end - obj_start).norm(dim=-1)
+    ctrl_steps_per_s = (steps - 1) * num_envs / max(loop_s, 1e-9)
+    return {
+        "task": spec.task_id, "embodiment": spec.embodiment, "num_robots": spec.num_robots, "terrain": spec.terrain.kind,
+        "device": str(sim.device), "device_name": _device_name(sim.device), "num_envs": num_envs, "seconds": seconds,
+        "control_steps": steps, "cuda_graph": sim.graph is not None,
+        "bodies_per_robot": scene.info["bodies_per_robot"], "joints_per_robot": scene.info["joints_per_robot"],
+        "dofs_per_robot": scene.info["dofs_per_robot"], "object_mass_kg": round(scene.info["object_mass"], 4),
+        "nconmax": sim.nconmax, "njmax": sim.njmax,
+        "base_height_min": round(float(h_min), 4), "base_height_mean": round(float(h_sum) / samples, 4),
+        "base_height_max": round(float(h_max), 4),
+        "object_displacement_max": round(float(disp.nan_to_num(0).max()), 4),
+        "object_displacement_mean": round(float(disp.nan_to_num(0).mean()), 4),
+        "nan_resets": int(nan_resets), "overflow_world_steps": int(overflow_steps),
+        "build_s": round(build_s, 3), "solver_init_s": round(init_s, 3), "first_step_s": round(first_step_s, 3),
+        "control_steps_per_s": round(ctrl_steps_per_s, 1),
+        "robot_control_steps_per_s": round(ctrl_steps_per_s * spec.num_robots, 1),
+        "physics_steps_per_s": round(ctrl_steps_per_s * spec.decimation, 1),
+    }
+
+
+def _device_name(device) -> str:
+    d = wp.get_device(device)
+    return d.name if d.is_cuda else "cpu"

@@ -1,0 +1,182 @@
+"""One world (n robots + one object + terrain) replicated into `num_envs` Newton worlds, and the solver settings.
+
+All worlds overlap at the origin (Newton keeps separate worlds from colliding) and share one global ground: a plane
+(flat) or one random height field (rough). Index maps into Newton's flat arrays are fixed strides per world and are
+checked against `model.body_world` at build time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+import newton
+
+from . import assets
+from .tasks import TaskSpec, spawn_layout
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """MuJoCo-Warp settings (Isaac Lab's Newton preset for the Go2, Newton collision pipeline)."""
+
+    iterations: int = 10
+    ls_iterations: int = 20
+    cone: str = "pyramidal"
+    integrator: str = "implicitfast"
+    impratio: float = 1.0
+    substeps: int = 1
+    """Solver steps per physics step of `TaskSpec.sim_dt` (Isaac Lab's newer rough preset uses 2)."""
+    contact_ke: float = 1.6e5
+    contact_kd: float = 1100.0
+    """Contact stiffness (N/m) and damping (N s/m) of every shape, Isaac Lab's rough preset."""
+    margin: float = 0.0
+    contacts_per_robot: int = 48
+    contacts_extra: int = 48
+    """nconmax per world = contacts_per_robot * n + contacts_extra (rough terrain doubles it)."""
+    rows_per_contact: int = 4
+    """njmax per world = rows_per_contact * nconmax + 32 per robot (pyramidal cones: 4 rows per condim-3 contact)."""
+
+    def nconmax(self, num_robots: int, rough: bool) -> int:
+        return (self.contacts_per_robot * num_robots + self.contacts_extra) * (2 if rough else 1)
+
+    def njmax(self, num_robots: int, rough: bool) -> int:
+        return self.rows_per_contact * self.nconmax(num_robots, rough) + 32 * num_robots
+
+
+@dataclass
+class Scene:
+    """A finalized Newton model of `num_envs` worlds plus the index maps the env needs."""
+
+    spec: TaskSpec
+    model: newton.Model
+    num_envs: int
+    settings: SolverSettings
+    bodies_per_world: int
+    robot_body_ids: np.ndarray
+    """(E, n, B) global body indices of each robot's bodies (B = 13 for go2: base first, then per leg)."""
+    robot_base_ids: np.ndarray
+    """(E, n) global body index of each robot's base."""
+    object_body_ids: np.ndarray
+    """(E,) global body index of the object."""
+    robot_coord_start: np.ndarray
+    """(E, n) start of each robot's joint coordinates in `joint_q` (go2: 7 free-joint coords then 12 joints)."""
+    robot_dof_start: np.ndarray
+    """(E, n) start of each robot's DoFs in `joint_qd` / `joint_target_*`."""
+    object_coord_start: np.ndarray
+    object_dof_start: np.ndarray
+    body_names: list[str]
+    """Body names of one robot, in its body order."""
+    joint_coord_offsets: np.ndarray
+    """(A,) offset of each actuated joint (go2: Isaac Lab order `assets.GO2_JOINT_NAMES`; point: x, y, yaw) in a
+    robot's coordinates (add `robot_coord_start`)."""
+    joint_dof_offsets: np.ndarray
+    """(A,) the same in a robot's DoFs (add `robot_dof_start`)."""
+    spawn_poses: list[tuple[float, float, float]]
+    """Nominal (x, y, yaw) of each robot at yaw offset 0, around the object at the origin."""
+    terrain_heights: np.ndarray | None
+    """(ncol, nrow) height grid (m) of the rough terrain, indexed [x, y]; None for flat."""
+    terrain_extent: float
+    """Half side (m) of the terrain grid."""
+    ground_shape: int
+    build_s: float = 0.0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def num_robots(self) -> int:
+        return self.spec.num_robots
+
+
+def rough_heights(spec: TaskSpec) -> np.ndarray:
+    """Isaac Lab-style random_rough grid: heights drawn from {lo, lo+step, ..., hi} (m) per cell, shape (N, N)."""
+    t = spec.terrain
+    n = int(round(t.size / t.resolution)) + 1
+    levels = np.arange(t.noise_range[0], t.noise_range[1] + 1e-9, t.noise_step)
+    rng = np.random.default_rng(t.seed)
+    return levels[rng.integers(0, len(levels), size=(n, n))].astype(np.float32)
+
+
+def robot_template(spec: TaskSpec, shape_cfg) -> newton.ModelBuilder:
+    return assets.go2_builder(shape_cfg) if spec.embodiment == "go2" else assets.point_builder()
+
+
+def build_scene(spec: TaskSpec, num_envs: int, device: str | None = None,
+                settings: SolverSettings | None = None) -> Scene:
+    """Build and finalize the replicated model of a task on `device` ('cpu' or 'cuda')."""
+    settings = settings or SolverSettings()
+    if not (isinstance(num_envs, int) and num_envs >= 1):
+        raise ValueError(f"num_envs={num_envs!r}: must be an int >= 1")
+    t0 = time.perf_counter()
+    rough = spec.terrain.kind == "rough"
+    shape_cfg = newton.ModelBuilder.ShapeConfig(ke=settings.contact_ke, kd=settings.contact_kd, margin=settings.margin,
+                                                mu=spec.terrain.dynamic_friction)
+    robot = robot_template(spec, shape_cfg)
+    obj = assets.object_builder(spec.object, mu=spec.terrain.dynamic_friction)
+    for b in (obj,):
+        for s in range(b.shape_count):
+            b.shape_material_ke[s], b.shape_material_kd[s] = settings.contact_ke, settings.contact_kd
+            b.shape_margin[s] = settings.margin
+
+    poses = spawn_layout(spec)
+    lift = spec.terrain.noise_range[1] if rough else 0.0
+    world = assets.new_builder()
+    for i, (x, y, yaw) in enumerate(poses):
+        z = (assets.GO2_STAND_HEIGHT + lift) if spec.embodiment == "go2" else 0.0
+        rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), float(yaw))
+        world.add_builder(robot, xform=wp.transform((x, y, z), rot), label_prefix=f"robot{i}")
+    world.add_builder(obj, xform=wp.transform((0.0, 0.0, spec.object.size[2] / 2 + lift + 0.002), wp.quat_identity()),
+                      label_prefix="object")
+
+    scene = assets.new_builder()
+    scene.replicate(world, num_envs)
+    ground_cfg = newton.ModelBuilder.ShapeConfig(mu=spec.terrain.dynamic_friction, ke=settings.contact_ke,
+                                                 kd=settings.contact_kd, margin=settings.margin)
+    heights = None
+    if rough:
+        heights = rough_heights(spec)  # [row=y, col=x] as Newton's Heightfield
+        half = spec.terrain.size / 2
+        hf = newton.Heightfield(data=heights, nrow=heights.shape[0], ncol=heights.shape[1], hx=half, hy=half,
+                                min_z=float(heights.min()), max_z=float(heights.max()))
+        ground = scene.add_shape_heightfield(heightfield=hf, cfg=ground_cfg, label="terrain")
+    else:
+        ground = scene.add_ground_plane(cfg=ground_cfg, label="terrain")
+    model = scene.finalize(device=device)
+
+    n, bpw = spec.num_robots, world.body_count
+    rb = robot.body_count
+    jpw, cpw, dpw = world.joint_count, world.joint_coord_count, world.joint_dof_count
+    e = np.arange(num_envs)[:, None]
+    robot_body_ids = (e[:, :, None] * bpw + (np.arange(n)[:, None] * rb + np.arange(rb))[None]).astype(np.int64)
+    object_body_ids = np.arange(num_envs) * bpw + n * rb
+    body_world = model.body_world.numpy()
+    assert (body_world[robot_body_ids] == e[:, :, None]).all() and (body_world[object_body_ids] == e[:, 0]).all()
+    rc, rd = robot.joint_coord_count, robot.joint_dof_count
+    body_names = [lbl.split("/")[-1] for lbl in robot.body_label]
+    base_local = body_names.index("base")
+    joint_names = [lbl.split("/")[-1] for lbl in robot.joint_label]
+    if spec.embodiment == "go2":
+        js = [joint_names.index(nm) for nm in assets.GO2_JOINT_NAMES]
+        coord_off = np.array([robot.joint_q_start[j] for j in js], dtype=np.int64)
+        dof_off = np.array([robot.joint_qd_start[j] for j in js], dtype=np.int64)
+    else:  # the planar joint's three coordinates x, y, yaw
+        coord_off = dof_off = np.arange(3, dtype=np.int64)
+    return Scene(
+        spec=spec, model=model, num_envs=num_envs, settings=settings, bodies_per_world=bpw,
+        robot_body_ids=robot_body_ids, robot_base_ids=robot_body_ids[:, :, base_local],
+        object_body_ids=object_body_ids,
+        robot_coord_start=(e * cpw + np.arange(n)[None] * rc).astype(np.int64),
+        robot_dof_start=(e * dpw + np.arange(n)[None] * rd).astype(np.int64),
+        object_coord_start=(np.arange(num_envs) * cpw + n * rc).astype(np.int64),
+        object_dof_start=(np.arange(num_envs) * dpw + n * rd).astype(np.int64),
+        body_names=body_names, joint_coord_offsets=coord_off, joint_dof_offsets=dof_off, spawn_poses=poses,
+        terrain_heights=None if heights is None else np.ascontiguousarray(heights.T),
+        terrain_extent=spec.terrain.size / 2, ground_shape=ground,
+        build_s=time.perf_counter() - t0,
+        info=dict(joints_per_world=jpw, coords_per_world=cpw, dofs_per_world=dpw, bodies_per_robot=rb,
+                  joints_per_robot=robot.joint_count, dofs_per_robot=rd, shapes_per_world=world.shape_count,
+                  object_mass=float(sum(obj.body_mass))),
+    )

@@ -1,0 +1,160 @@
+"""The only stepping code: Model/State/Control, Newton collision pipeline + MuJoCo-Warp, CUDA graph, per-world
+reset, overflow accounting and the NaN guard.
+
+State tensors are zero-copy torch views of Warp arrays (`Simulator.view`): nothing crosses to the host in `step`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import warp as wp
+
+import newton
+from newton.sensors import SensorContact
+
+from .scene import Scene
+
+
+@wp.kernel
+def _accumulate_overflow(step_bits: wp.array[wp.int32], acc: wp.array[wp.int32]):
+    w = wp.tid()
+    acc[w] = acc[w] | step_bits[w]
+
+
+class Simulator:
+    """Decimated physics stepping of a `Scene` with contact sensing.
+
+    One `step()` advances every world by one control step (`decimation` physics steps of `sim_dt`, each split in
+    `settings.substeps` solver steps). On CUDA the whole control step is one captured CUDA graph.
+    Sensors: robot-object contact forces (`object_contact`) and terrain contacts of every robot body
+    (`terrain_contact`), both from `newton.sensors.SensorContact` over the pipeline's contacts.
+    """
+
+    def __init__(self, scene: Scene, use_cuda_graph: bool = True, external_wrenches: bool = False):
+        self.scene = scene
+        spec, model, st = scene.spec, scene.model, scene.settings
+        self.model = model
+        self.device = model.device
+        self.num_envs = scene.num_envs
+        rough = spec.terrain.kind == "rough"
+        self.nconmax = st.nconmax(spec.num_robots, rough)
+        self.njmax = st.njmax(spec.num_robots, rough)
+        self.solver = newton.solvers.SolverMuJoCo(
+            model, solver="newton", use_mujoco_contacts=False, nconmax=self.nconmax, njmax=self.njmax,
+            iterations=st.iterations, ls_iterations=st.ls_iterations, cone=st.cone, integrator=st.integrator,
+            impratio=st.impratio)
+        self.pipeline = newton.CollisionPipeline(model, rigid_contact_max=self.solver.get_max_contact_count(),
+                                                 soft_contact_max=0)
+        self.contacts = self.pipeline.contacts()
+        self.physics_dt = spec.sim_dt / st.substeps
+        self.steps_per_control = spec.decimation * st.substeps
+
+        robot_bodies = [int(i) for i in scene.robot_body_ids.reshape(-1)]
+        self.object_contact = SensorContact(model, sensing_bodies=[int(i) for i in scene.object_body_ids],
+                                            counterpart_bodies=robot_bodies, request_contact_attributes=False)
+        self.terrain_contact = SensorContact(model, sensing_bodies=robot_bodies, counterpart_shapes=[scene.ground_shape],
+                                             request_contact_attributes=False)
+        kinds = set(self.object_contact.solver_observable_kinds) | set(self.terrain_contact.solver_observable_kinds)
+        kinds.add(newton.solvers.SolverMuJoCo.ObservableKind.OVERFLOW)
+        self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
+
+        self.state_0, self.state_1 = model.state(), model.state()
+        self._state_a, self._state_b = self.state_0, self.state_1
+        self.control = model.control()
+        newton.eval_fk(model, model.joint_q, model.joint_qd, self.state_0)
+        self.overflow_bits = wp.zeros(self.num_envs, dtype=wp.int32, device=self.device)
+        """OR of the solver's per-world overflow bits over the last control step."""
+        self._world_mask = wp.zeros(self.num_envs + 1, dtype=wp.bool, device=self.device)
+        self.body_wrench = wp.zeros_like(self.state_0.body_f) if external_wrenches else None
+        """World-frame wrench (fx, fy, fz, tx, ty, tz; N, N m) applied at each body's COM in every physics step,
+        when the simulator was made with `external_wrenches=True` (events write it through `view`)."""
+        self.graph = None
+        self._use_graph = use_cuda_graph and wp.get_device(self.device).is_cuda
+
+    # ---------------------------------------------------------------------------------------------------------
+    def _physics_step(self):
+        if self.body_wrench is None:
+            self.state_0.clear_forces()
+        else:
+            wp.copy(self.state_0.body_f, self.body_wrench)
+        self.pipeline.collide(self.state_0, self.contacts)
+        self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.physics_dt,
+                         observables=self.observables)
+        wp.launch(_accumulate_overflow, dim=self.num_envs, inputs=[self.observables.overflow, self.overflow_bits],
+                  device=self.device)
+        self.state_0, self.state_1 = self.state_1, self.state_0
+
+    def _control_step(self):
+        self.overflow_bits.zero_()
+        for _ in range(self.steps_per_control):
+            self._physics_step()
+        if self.state_0 is not self._state_a:  # odd step count: keep the views on state A valid
+            self._state_a.assign(self.state_0)
+            self.state_0, self.state_1 = self._state_a, self._state_b
+        self.object_contact.update(self.state_0, self.contacts, observables=self.observables)
+        self.terrain_contact.update(self.state_0, self.contacts, observables=self.observables)
+
+    def step(self):
+        """Advance all worlds by one control step."""
+        if self._use_graph:
+            if self.graph is None:
+                self._control_step()  # warm-up: compiles kernels and allocates outside the capture
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._control_step()
+                self.graph = capture.graph
+            wp.capture_launch(self.graph)
+        else:
+            self._control_step()
+
+    # ---------------------------------------------------------------------------------------------------------
+    def view(self, arr: wp.array) -> torch.Tensor:
+        """Zero-copy torch view of a Warp array."""
+        return wp.to_torch(arr)
+
+    def reset_worlds(self, world_mask: torch.Tensor, joint_q: torch.Tensor | None = None,
+                     joint_qd: torch.Tensor | None = None):
+        """Reset the worlds where `world_mask` (E,) bool is true: MuJoCo's warm-start/ctrl buffers are cleared and
+        the joint state is set to the model defaults, or to `joint_q` / `joint_qd` (full flat arrays whose masked
+        worlds' entries are used). No host synchronisation."""
+        mask = self.view(self._world_mask)
+        mask[: self.num_envs].copy_(world_mask)
+        self.solver.reset(self.state_0, world_mask=self._world_mask)
+        q, qd = self.view(self.state_0.joint_q), self.view(self.state_0.joint_qd)
+        if joint_q is not None:
+            cw = self.scene.info["coords_per_world"]
+            sel = world_mask.repeat_interleave(cw)
+            q.copy_(torch.where(sel, joint_q, q))
+        if joint_qd is not None:
+            dw = self.scene.info["dofs_per_world"]
+            sel = world_mask.repeat_interleave(dw)
+            qd.copy_(torch.where(sel, joint_qd, qd))
+        joint_world_mask = self._joint_mask(world_mask)
+        newton.eval_fk(self.model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0,
+                       mask=wp.from_torch(joint_world_mask))
+
+    def _joint_mask(self, world_mask: torch.Tensor) -> torch.Tensor:
+        """Per-articulation mask from a per-world mask (eval_fk's mask is per articulation)."""
+        if not hasattr(self, "_articulation_world"):
+            self._articulation_world = torch.as_tensor(self.model.articulation_world.numpy(), device=world_mask.device,
+                                                       dtype=torch.long)
+        return world_mask[self._articulation_world]
+
+    def nonfinite_worlds(self) -> torch.Tensor:
+        """(E,) bool: worlds whose body poses or velocities are not finite."""
+        bq = self.view(self.state_0.body_q).view(self.num_envs, -1)
+        bqd = self.view(self.state_0.body_qd).view(self.num_envs, -1)
+        return ~(torch.isfinite(bq).all(dim=1) & torch.isfinite(bqd).all(dim=1))
+
+    def robot_object_forces(self) -> torch.Tensor:
+        """(E, n, 3) world-frame contact force (N) that each robot's bodies exert on the object... as sensed on the
+        object: the force on the object from robot i."""
+        fm = self.view(self.object_contact.force_matrix)  # (E, n*B, 3)
+        s = self.scene
+        return fm.view(s.num_envs, s.num_robots, -1, 3).sum(dim=2)
+
+    def terrain_forces(self) -> torch.Tensor:
+        """(E, n, B, 3) world-frame terrain contact force (N) on each robot body."""
+        tf = self.view(self.terrain_contact.force_matrix)  # (E*n*B, 1, 3)
+        s = self.scene
+        return tf.view(s.num_envs, s.num_robots, -1, 3)
