@@ -38,11 +38,14 @@ def terrain_height_at(scene: Scene, xy: torch.Tensor) -> torch.Tensor:
 
 
 def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settings: SolverSettings | None = None,
-              use_cuda_graph: bool = True, object_force: tuple[float, float] | None = None) -> dict:
+              use_cuda_graph: bool = True, object_force: tuple[float, float] | None = None,
+              timed_steps: int = 0) -> dict:
     """Hold the default pose (go2: PD targets = default pose; point: zero velocity) for `seconds` and measure.
 
     `object_force` (N, world x/y) pushes every object for the first half of the run, to check it moves and stops.
-    Returns a JSON-able report; timings exclude the first (compiling) control step.
+    Returns a JSON-able report; timings exclude the first (compiling) control step. With `timed_steps` > 0, a tight
+    loop of that many control steps (no checks, one synchronisation) runs after the checked run and gives
+    `control_steps_per_s`; otherwise it comes from the checked loop.
     """
     t0 = time.perf_counter()
     scene = build_scene(spec, num_envs, device=device, settings=settings)
@@ -94,10 +97,18 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
             sim.reset_worlds(bad)  # no host sync: an all-false mask resets nothing
     wp.synchronize_device(sim.device)
     loop_s = time.perf_counter() - t0
+    checked_rate = (steps - 1) * num_envs / max(loop_s, 1e-9)
+    if timed_steps > 0:
+        t0 = time.perf_counter()
+        for _ in range(timed_steps):
+            sim.step()
+        wp.synchronize_device(sim.device)
+        ctrl_steps_per_s = timed_steps * num_envs / (time.perf_counter() - t0)
+    else:
+        ctrl_steps_per_s = checked_rate
     samples = max(1, (steps - 1) // 10)
     obj_end = body_q[obj_ids, :2]
     disp = (obj_end - obj_start).norm(dim=-1)
-    ctrl_steps_per_s = (steps - 1) * num_envs / max(loop_s, 1e-9)
     return {
         "task": spec.task_id, "embodiment": spec.embodiment, "num_robots": spec.num_robots, "terrain": spec.terrain.kind,
         "device": str(sim.device), "device_name": _device_name(sim.device), "num_envs": num_envs, "seconds": seconds,
@@ -109,8 +120,10 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
         "base_height_max": round(float(h_max), 4),
         "object_displacement_max": round(float(disp.nan_to_num(0).max()), 4),
         "object_displacement_mean": round(float(disp.nan_to_num(0).mean()), 4),
+        "object_speed_end_max": round(float(sim.view(sim.state_0.body_qd)[obj_ids, :3].norm(dim=-1).nan_to_num(0).max()), 4),
         "nan_resets": int(nan_resets), "overflow_world_steps": int(overflow_steps),
         "build_s": round(build_s, 3), "solver_init_s": round(init_s, 3), "first_step_s": round(first_step_s, 3),
+        "checked_control_steps_per_s": round(checked_rate, 1), "timed_steps": timed_steps,
         "control_steps_per_s": round(ctrl_steps_per_s, 1),
         "robot_control_steps_per_s": round(ctrl_steps_per_s * spec.num_robots, 1),
         "physics_steps_per_s": round(ctrl_steps_per_s * spec.decimation, 1),

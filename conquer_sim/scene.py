@@ -35,8 +35,11 @@ class SolverSettings:
     contact_kd: float = 1100.0
     """Contact stiffness (N/m) and damping (N s/m) of every shape, Isaac Lab's rough preset."""
     margin: float = 0.0
-    contacts_per_robot: int = 48
-    contacts_extra: int = 48
+    gap: float = 0.02
+    """Contact detection gap (m): pairs closer than this become (speculative) contacts. Newton's default 0.1 m
+    triples the contact count of feet and objects on a height field; 2 cm covers 4 m/s at 200 Hz."""
+    contacts_per_robot: int = 24
+    contacts_extra: int = 40
     """nconmax per world = contacts_per_robot * n + contacts_extra (rough terrain doubles it)."""
     rows_per_contact: int = 4
     """njmax per world = rows_per_contact * nconmax + 32 per robot (pyramidal cones: 4 rows per condim-3 contact)."""
@@ -131,10 +134,12 @@ def build_scene(spec: TaskSpec, num_envs: int, device: str | None = None,
     world.add_builder(obj, xform=wp.transform((0.0, 0.0, spec.object.size[2] / 2 + lift + 0.002), wp.quat_identity()),
                       label_prefix="object")
 
+    for k in range(world.shape_count):
+        world.shape_gap[k] = settings.gap
     scene = assets.new_builder()
     scene.replicate(world, num_envs)
     ground_cfg = newton.ModelBuilder.ShapeConfig(mu=spec.terrain.dynamic_friction, ke=settings.contact_ke,
-                                                 kd=settings.contact_kd, margin=settings.margin)
+                                                 kd=settings.contact_kd, margin=settings.margin, gap=settings.gap)
     heights = None
     if rough:
         heights = rough_heights(spec)  # [row=y, col=x] as Newton's Heightfield

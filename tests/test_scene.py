@@ -1,0 +1,51 @@
+"""Scenes on CPU: the Go2 holds its default pose on flat and rough terrain, objects react to pushes, every canonical
+task builds."""
+
+import math
+
+import pytest
+
+from conquer_sim.check import hold_pose
+from conquer_sim.scene import build_scene
+from conquer_sim.tasks import CANONICAL_TASK_IDS, get_task
+
+
+@pytest.mark.parametrize("task, num_envs", [
+    ("1d-cube-flat", 16), ("1d-cube-rough", 16), ("3d-cuboid-flat", 4), ("3d-tri-rough", 4),
+])
+def test_go2_holds_default_pose_for_5_s(task, num_envs):
+    r = hold_pose(get_task(task), num_envs, 5.0, "cpu")
+    assert r["nan_resets"] == 0 and r["overflow_world_steps"] == 0
+    assert r["bodies_per_robot"] == 13 and r["dofs_per_robot"] == 18
+    # base height above the local terrain: PD at stiffness 25 sags a little, collapsed is below 0.15 m
+    assert 0.22 <= r["base_height_min"] and r["base_height_max"] <= 0.40, r
+    assert r["object_displacement_max"] < 0.05, r  # nobody pushes: the object stays put
+
+
+def test_object_pushed_by_external_force_moves_then_rests():
+    # 56 N for 1 s at the COM of the 5 kg, 1 x 1 x 0.8 m cube: above sliding friction (0.95 * 5 kg * 9.81 = 46.6 N),
+    # below tipping (F * 0.4 m > 49 N * 0.5 m needs 61 N) -> it slides about 1 m, then friction stops it
+    r = hold_pose(get_task("1d-cube-flat"), 1, 2.0, "cpu", object_force=(56.0, 0.0))
+    assert 0.3 < r["object_displacement_max"] < 2.0, r
+    assert r["object_speed_end_max"] < 0.05, r
+    # 30 N stays below static friction: the cube must not slide
+    r = hold_pose(get_task("1d-cube-flat"), 1, 1.0, "cpu", object_force=(30.0, 0.0))
+    assert r["object_displacement_max"] < 0.02, r
+
+
+def test_point_embodiment_holds_still():
+    r = hold_pose(get_task("2d-cuboid-flat-point"), 2, 1.0, "cpu")
+    assert r["nan_resets"] == 0 and r["bodies_per_robot"] == 1 and r["dofs_per_robot"] == 3
+    assert math.isclose(r["base_height_min"], 0.25, abs_tol=1e-3) and r["object_displacement_max"] < 0.01
+
+
+@pytest.mark.parametrize("task", CANONICAL_TASK_IDS)
+def test_every_canonical_task_builds(task):
+    spec = get_task(task)
+    s = build_scene(spec, 2, device="cpu")
+    n = spec.num_robots
+    assert s.robot_body_ids.shape == (2, n, 13) and s.object_body_ids.shape == (2,)
+    assert s.model.world_count == 2
+    assert math.isclose(s.info["object_mass"], spec.object.mass, rel_tol=1e-4)
+    assert s.model.body_count == 2 * (13 * n + 1)
+    assert (s.terrain_heights is None) == (spec.terrain.kind == "flat")
