@@ -17,26 +17,6 @@ from .sim import Simulator
 from .tasks import TaskSpec
 
 
-def terrain_height_at(scene: Scene, xy: torch.Tensor) -> torch.Tensor:
-    """Terrain height (m) under world points `xy` (..., 2): 0 on flat, bilinear in the rough grid."""
-    if scene.terrain_heights is None:
-        return torch.zeros(xy.shape[:-1], device=xy.device)
-    grid = getattr(scene, "_height_grid_t", None)
-    if grid is None or grid.device != xy.device:
-        grid = torch.as_tensor(scene.terrain_heights, device=xy.device)
-        scene._height_grid_t = grid
-    n = grid.shape[0]
-    res = 2 * scene.terrain_extent / (n - 1)
-    u = ((xy + scene.terrain_extent) / res).clamp(0, n - 1 - 1e-4)
-    i0 = u.floor().long()
-    f = u - i0
-    ix, iy = i0[..., 0], i0[..., 1]
-    fx, fy = f[..., 0], f[..., 1]
-    h00, h10 = grid[ix, iy], grid[ix + 1, iy]
-    h01, h11 = grid[ix, iy + 1], grid[ix + 1, iy + 1]
-    return (h00 * (1 - fx) + h10 * fx) * (1 - fy) + (h01 * (1 - fx) + h11 * fx) * fy
-
-
 def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settings: SolverSettings | None = None,
               use_cuda_graph: bool = True, object_force: tuple[float, float] | None = None,
               timed_steps: int = 0) -> dict:
@@ -88,7 +68,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
         overflow_steps += (overflow != 0).sum()
         if k % 10 == 0:
             base = body_q[base_ids]  # (E, n, 7)
-            h = base[..., 2] - terrain_height_at(scene, base[..., :2])
+            h = base[..., 2] - scene.height_at(base[..., :2])
             h = torch.where(bad[:, None], torch.nan, h)
             h_min = torch.minimum(h_min, h.nan_to_num(math.inf).min())
             h_max = torch.maximum(h_max, h.nan_to_num(-math.inf).max())

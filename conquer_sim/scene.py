@@ -88,10 +88,30 @@ class Scene:
     ground_shape: int
     build_s: float = 0.0
     info: dict = field(default_factory=dict)
+    _height_grid: dict = field(default_factory=dict, repr=False)
 
     @property
     def num_robots(self) -> int:
         return self.spec.num_robots
+
+    def height_at(self, xy: "torch.Tensor") -> "torch.Tensor":
+        """Terrain height (m) under world points `xy` (..., 2): 0 on flat; on rough, bilinear in the height grid
+        (equal to the simulator's triangulated surface at the grid nodes), clamped at the patch border."""
+        import torch
+
+        if self.terrain_heights is None:
+            return torch.zeros(xy.shape[:-1], device=xy.device)
+        grid = self._height_grid.get(xy.device)
+        if grid is None:
+            grid = self._height_grid[xy.device] = torch.as_tensor(self.terrain_heights, device=xy.device)
+        n = grid.shape[0]
+        res = 2 * self.terrain_extent / (n - 1)
+        u = ((xy + self.terrain_extent) / res).clamp(0, n - 1 - 1e-4)
+        i0 = u.floor().long()
+        f = u - i0
+        ix, iy, fx, fy = i0[..., 0], i0[..., 1], f[..., 0], f[..., 1]
+        h00, h10, h01, h11 = grid[ix, iy], grid[ix + 1, iy], grid[ix, iy + 1], grid[ix + 1, iy + 1]
+        return (h00 * (1 - fx) + h10 * fx) * (1 - fy) + (h01 * (1 - fx) + h11 * fx) * fy
 
 
 def rough_heights(spec: TaskSpec) -> np.ndarray:
@@ -128,9 +148,14 @@ def build_scene(spec: TaskSpec, num_envs: int, device: str | None = None,
     lift = spec.terrain.noise_range[1] if rough else 0.0
     world = assets.new_builder()
     for i, (x, y, yaw) in enumerate(poses):
-        z = (assets.GO2_STAND_HEIGHT + lift) if spec.embodiment == "go2" else 0.0
-        rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), float(yaw))
-        world.add_builder(robot, xform=wp.transform((x, y, z), rot), label_prefix=f"robot{i}")
+        if spec.embodiment == "go2":
+            rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), float(yaw))
+            world.add_builder(robot, xform=wp.transform((x, y, assets.GO2_STAND_HEIGHT + lift), rot),
+                              label_prefix=f"robot{i}")
+        else:  # planar joint at the world origin: its coordinates (x, y, yaw) are the robot's world pose
+            c0 = world.joint_coord_count
+            world.add_builder(robot, xform=wp.transform_identity(), label_prefix=f"robot{i}")
+            world.joint_q[c0:c0 + 3] = [x, y, yaw]
     world.add_builder(obj, xform=wp.transform((0.0, 0.0, spec.object.size[2] / 2 + lift + 0.002), wp.quat_identity()),
                       label_prefix="object")
 

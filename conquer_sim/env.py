@@ -1,0 +1,372 @@
+"""`PushEnv`: the vectorized multi-agent push-to-goal env over the Newton worlds of a `TaskSpec`.
+
+actions (E, n, A) -> joint targets (go2: default pose + 0.25 a, in Isaac Lab's joint order) or planar velocity
+commands (point: a in [-1, 1] x `assets.POINT_MAX_SPEED`, body frame) -> decimated physics (one CUDA graph on GPU)
+-> `PushState` -> SAG tokens, the 16 reward terms, terminations, maintained success -> auto-reset of finished worlds.
+Everything stays on the env's device as torch views of Warp arrays; the only host round trip per step is the
+action check (`check_actions=True`, a NaN/inf test that must raise).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import warp as wp
+
+from . import assets
+from .embodiment import HEIGHT_SCAN_POINTS, get_embodiment
+from .mdp import events as ev
+from .mdp import observations as obs_terms
+from .mdp import rewards as rew
+from .mdp import terminations as term
+from .mdp.math import quat_rotate_inverse, yaw_quat
+from .scene import Scene, SolverSettings, build_scene
+from .sim import Simulator
+from .tasks import TaskSpec, get_task
+
+ACTION_SCALE = 0.25
+"""rad per unit action around the default pose (Isaac Lab's Go2)."""
+ACTION_CLIP = 100.0
+"""Actions are clipped to +-ACTION_CLIP (rsl-rl's clip_actions default for Isaac Lab envs)."""
+SPAWN_JITTER = (0.05, 0.1)
+"""Reset noise of robot starts: m in x/y, rad in yaw (on top of the ring layout, rotated with the object's yaw)."""
+
+
+def height_scan_grid() -> torch.Tensor:
+    """(187, 2) ray offsets (m) in the yaw-aligned base frame: x in [-0.8, 0.8], y in [-0.5, 0.5] at 0.1 m, x fastest."""
+    xs = torch.arange(-0.8, 0.8 + 1e-6, 0.1)
+    ys = torch.arange(-0.5, 0.5 + 1e-6, 0.1)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    grid = torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)
+    assert grid.shape[0] == HEIGHT_SCAN_POINTS
+    return grid
+
+
+class PushEnv:
+    """E worlds x n robots pushing one object to a sampled target.
+
+    Step returns `(obs, rewards (E, n), terminated (E,), truncated (E,), info)`; `obs` is a dict with the flat
+    per-robot vector `policy` (E, n, D), the SAG tokens `self` (E, n, S), `ally` (E, n, n-1, A), `goal` (E, n, G),
+    and the centralized `team` state (E, T). `info["log"]` holds per-term episode sums and SR of the episodes that
+    ended (running means, for TensorBoard), `info["episode_success"]` the per-world success flag of episodes that
+    ended this step.
+    """
+
+    def __init__(self, spec: TaskSpec | str, num_envs: int | None = None, device: str = "cpu", seed: int = 0,
+                 events: ev.EventConfig | None = None, reward_cfg: rew.RewardConfig | None = None,
+                 settings: SolverSettings | None = None, use_cuda_graph: bool = True, check_actions: bool = True):
+        self.spec = get_task(spec) if isinstance(spec, str) else spec
+        self.num_envs = num_envs or self.spec.default_num_envs
+        self.num_robots = self.spec.num_robots
+        self.embodiment = get_embodiment(self.spec.embodiment)
+        self.action_dim = self.embodiment.action_dim
+        self.obs_dim = self.embodiment.obs_dim(self.num_robots)
+        self.max_episode_steps = self.spec.max_episode_steps
+        self.dt = self.spec.control_dt
+        self.reward_cfg = reward_cfg or rew.RewardConfig()
+        self.events = events or ev.EventConfig()
+        self.check_actions = check_actions
+        self.scene: Scene = build_scene(self.spec, self.num_envs, device=device, settings=settings)
+        self.sim = Simulator(self.scene, use_cuda_graph=use_cuda_graph, external_wrenches=False)
+        self.device = self.sim.view(self.sim.state_0.body_q).device
+        self._closed = False
+        self._init_buffers(seed)
+        ev.apply_startup(self)
+        self.reset()
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _init_buffers(self, seed: int):
+        s, dev, E, n = self.scene, self.device, self.num_envs, self.num_robots
+        t = lambda a, dtype=torch.long: torch.as_tensor(np.asarray(a), dtype=dtype, device=dev)  # noqa: E731
+        self.generator = torch.Generator(device=dev)
+        self.generator.manual_seed(seed)
+        self.body_q = self.sim.view(self.sim.state_0.body_q)
+        self.body_qd = self.sim.view(self.sim.state_0.body_qd)
+        self.joint_q = self.sim.view(self.sim.state_0.joint_q)
+        self.joint_qd = self.sim.view(self.sim.state_0.joint_qd)
+        self.target_q = self.sim.view(self.sim.control.joint_target_q)
+        self.target_qd = self.sim.view(self.sim.control.joint_target_qd)
+        self.base_ids, self.object_ids = t(s.robot_base_ids), t(s.object_body_ids)
+        self.coord_idx = t(s.robot_coord_start[..., None] + s.joint_coord_offsets)  # (E, n, J or 3)
+        self.dof_idx = t(s.robot_dof_start[..., None] + s.joint_dof_offsets)
+        self.robot_coord_start, self.object_coord_start = t(s.robot_coord_start), t(s.object_coord_start)
+        self.default_q = self.joint_q.clone()  # model defaults (default pose, spawn ring)
+        names = s.body_names
+        body_ids = t(s.robot_body_ids)
+        go2 = self.spec.embodiment == "go2"
+        illegal = [i for i, b in enumerate(names) if b == "base" or b.endswith("_thigh")] if go2 else []
+        feet = [i for i, b in enumerate(names) if b.endswith("_calf")] if go2 else []
+        self._illegal_local, self._feet_local = t(illegal), t(feet)
+        self.num_joints = len(s.joint_coord_offsets) if go2 else 0
+        if go2:
+            ke = self.sim.view(self.sim.model.joint_target_ke)
+            kd = self.sim.view(self.sim.model.joint_target_kd)
+            eff = self.sim.view(self.sim.model.joint_effort_limit)
+            self._ke, self._kd, self._effort = ke[self.dof_idx], kd[self.dof_idx], eff[self.dof_idx]
+            self.default_joint_pos = t(assets.GO2_DEFAULT_JOINT_POS, torch.float32)
+        self.scan_grid = height_scan_grid().to(dev)
+        # spawn layout in the object frame (object yaw 0), rotated at each reset
+        self.spawn_local = t(s.spawn_poses, torch.float32)  # (n, 3) x, y, yaw
+        self.object_z0 = self.spec.object.size[2] / 2 + (self.spec.terrain.noise_range[1] if self.spec.terrain.kind == "rough" else 0.0) + 0.002
+        poly = self.spec.object.footprint_polygon()
+        normals, offsets = [], []
+        for (x0, y0), (x1, y1) in zip(poly, poly[1:] + poly[:1]):
+            nx, ny = y1 - y0, -(x1 - x0)
+            norm = math.hypot(nx, ny)
+            normals.append((nx / norm, ny / norm))
+            offsets.append((nx * x0 + ny * y0) / norm)
+        self.face_normals, self.face_offsets = t(normals, torch.float32), t(offsets, torch.float32)
+        self.half_extents = t(self.spec.object.half_extents, torch.float32)
+        self.coverage_radius = max(math.hypot(x, y) for x, y in poly) + self.reward_cfg.coverage_margin
+        f = torch.zeros
+        A = self.action_dim
+        self.actions = f(E, n, A, device=dev)
+        self.last_actions = f(E, n, A, device=dev)
+        self.prev_joint_vel = f(E, n, self.num_joints, device=dev)
+        self.episode_step = f(E, dtype=torch.long, device=dev)
+        self.hold_counter = f(E, dtype=torch.long, device=dev)
+        self.progress_enabled = torch.ones(E, dtype=torch.bool, device=dev)
+        self.prev_distance = f(E, device=dev)
+        self.target_pos = f(E, 3, device=dev)
+        self.object_mass = torch.full((E,), self.spec.object.mass, device=dev)
+        self.feet_air = f(E, n, len(feet), device=dev)
+        self.feet_contact = torch.zeros(E, n, len(feet), dtype=torch.bool, device=dev)
+        self.episode_sums = {k: f(E, device=dev) for k in rew.WEIGHTS}
+        self.episode_return = f(E, device=dev)
+        self.nan_resets = f((), dtype=torch.long, device=dev)
+        self.episodes_done = f((), dtype=torch.long, device=dev)
+        self.episodes_succeeded = f((), dtype=torch.long, device=dev)
+        self._log_sums = {k: f((), device=dev) for k in list(rew.WEIGHTS) + ["success", "fall", "time_out", "return"]}
+        self._log_count = f((), device=dev)
+        self._log_age = 0
+        self.log_window = 48
+        """Control steps over which `info['log']` running means are accumulated (one rsl-rl rollout)."""
+        self.push_timer = f(E, device=dev)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _uniform(self, shape, lo, hi):
+        return torch.rand(shape, generator=self.generator, device=self.device) * (hi - lo) + lo
+
+    def _reset_worlds(self, mask: torch.Tensor):
+        """Sample new episodes in the worlds of `mask` (E,) bool: object yaw, robot ring, target; no host sync."""
+        E, n, dev = self.num_envs, self.num_robots, self.device
+        psi = self._uniform((E,), -math.pi, math.pi)
+        c, s = torch.cos(psi)[:, None], torch.sin(psi)[:, None]
+        lx, ly, lyaw = self.spawn_local[:, 0], self.spawn_local[:, 1], self.spawn_local[:, 2]
+        jx, jyaw = SPAWN_JITTER
+        rx = c * lx - s * ly + self._uniform((E, n), -jx, jx)
+        ry = s * lx + c * ly + self._uniform((E, n), -jx, jx)
+        ryaw = lyaw + psi[:, None] + self._uniform((E, n), -jyaw, jyaw)
+        q = self.default_q.clone()
+        qd = torch.zeros_like(self.joint_qd)
+        rc = self.robot_coord_start
+        if self.spec.embodiment == "go2":
+            q[rc + 0], q[rc + 1] = rx, ry
+            quat = yaw_quat(ryaw)
+            for k in range(4):
+                q[rc + 3 + k] = quat[..., k]
+        else:
+            q[rc + 0], q[rc + 1], q[rc + 2] = rx, ry, ryaw
+        oc = self.object_coord_start
+        oq = yaw_quat(psi)
+        q[oc + 0], q[oc + 1], q[oc + 2] = 0.0, 0.0, self.object_z0
+        for k in range(4):
+            q[oc + 3 + k] = oq[:, k]
+        self.sim.reset_worlds(mask, joint_q=q, joint_qd=qd)
+        # target: ring of radius r around the object (1 robot) or x, y in [-h, h] (teams)
+        tgt = self.spec.target
+        if tgt.kind == "ring":
+            theta = self._uniform((E,), 0.0, 2 * math.pi)
+            txy = torch.stack([tgt.radius * torch.cos(theta), tgt.radius * torch.sin(theta)], dim=-1)
+        else:
+            txy = self._uniform((E, 2), -tgt.half_range, tgt.half_range)
+        new_target = torch.cat([txy, torch.full((E, 1), self.object_z0, device=dev)], dim=-1)
+        m1 = mask[:, None]
+        self.target_pos.copy_(torch.where(m1, new_target, self.target_pos))
+        self.prev_distance.copy_(torch.where(mask, txy.norm(dim=-1), self.prev_distance))
+        for buf in (self.episode_step, self.hold_counter, self.episode_return):
+            buf.masked_fill_(mask, 0)
+        self.progress_enabled |= mask
+        m3 = mask[:, None, None]
+        for buf in (self.actions, self.last_actions, self.prev_joint_vel, self.feet_air):
+            buf.copy_(torch.where(m3, 0.0, buf))
+        self.feet_contact &= ~m3
+        for v in self.episode_sums.values():
+            v.masked_fill_(mask, 0.0)
+        ev.apply_reset(self, mask)
+
+    def reset(self) -> dict:
+        """Reset every world and return the observations."""
+        self._reset_worlds(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
+        return self._observe(self._gather())[0]
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _gather(self) -> obs_terms.PushState:
+        base = self.body_q[self.base_ids]
+        vel = self.body_qd[self.base_ids]
+        obj, ovel = self.body_q[self.object_ids], self.body_qd[self.object_ids]
+        if self.num_joints:
+            jp = self.joint_q[self.coord_idx] - self.default_joint_pos
+            jv = self.joint_qd[self.dof_idx]
+        else:
+            jp = jv = base.new_zeros(self.num_envs, self.num_robots, 0)
+        yaw = obs_terms.yaw_of(base[..., 3:7])
+        c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]
+        gx, gy = self.scan_grid[:, 0], self.scan_grid[:, 1]
+        pts = torch.stack([base[..., 0:1] + c * gx - s * gy, base[..., 1:2] + s * gx + c * gy], dim=-1)
+        dist = (obj[:, None, :2] - self.target_pos[:, None, :2]).norm(dim=-1)[:, 0]
+        return obs_terms.PushState(
+            base_pos=base[..., :3], base_quat=base[..., 3:7], base_lin_vel=vel[..., :3], base_ang_vel=vel[..., 3:6],
+            joint_pos_rel=jp, joint_vel=jv, prev_action=self.actions, object_force=self.sim.robot_object_forces(),
+            object_pos=obj[:, :3], object_quat=obj[:, 3:7], object_lin_vel=ovel[:, :3], object_ang_vel=ovel[:, 3:6],
+            target_pos=self.target_pos, in_tolerance=dist <= self.spec.success.tolerance, object_mass=self.object_mass,
+            half_extents=self.half_extents, face_normals=self.face_normals, face_offsets=self.face_offsets,
+            height_scan=self.scene.height_at(pts))
+
+    def _observe(self, st: obs_terms.PushState) -> tuple[dict, torch.Tensor]:
+        emb = self.embodiment
+        self_tok = obs_terms.self_token(st, emb)
+        ally = obs_terms.ally_tokens(st, emb)
+        goal = obs_terms.goal_token(st)
+        E, n = self.num_envs, self.num_robots
+        flat = torch.cat([self_tok, ally.reshape(E, n, -1), goal], dim=-1)
+        obs = {"policy": flat, "self": self_tok, "ally": ally, "goal": goal,
+               "team": obs_terms.team_state(st, self_tok)}
+        bad = ~torch.isfinite(flat).reshape(E, -1).all(dim=1)
+        return obs, bad
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _validate(self, actions) -> torch.Tensor:
+        if self._closed:
+            raise RuntimeError("PushEnv.step() after close(); make a new env")
+        shape = (self.num_envs, self.num_robots, self.action_dim)
+        if not isinstance(actions, torch.Tensor):
+            raise TypeError(f"actions must be a torch.Tensor of shape {shape}, got {type(actions).__name__}")
+        if tuple(actions.shape) != shape:
+            raise ValueError(f"actions have shape {tuple(actions.shape)}; this env needs (num_envs, num_robots, "
+                             f"action_dim) = {shape}")
+        if not actions.is_floating_point():
+            raise TypeError(f"actions must be floating point, got {actions.dtype}")
+        if actions.device != self.device:
+            raise ValueError(f"actions are on {actions.device}; this env runs on {self.device} (use .to(env.device))")
+        if self.check_actions and not bool(torch.isfinite(actions).all()):
+            raise ValueError("actions contain NaN or inf (check the policy's outputs)")
+        return actions.to(torch.float32).clamp(-ACTION_CLIP, ACTION_CLIP)
+
+    def _apply_actions(self, a: torch.Tensor):
+        if self.spec.embodiment == "go2":
+            self.target_q[self.coord_idx] = self.default_joint_pos + ACTION_SCALE * a
+        else:
+            cmd = a.clamp(-1.0, 1.0) * torch.tensor(assets.POINT_MAX_SPEED, device=self.device)
+            yaw = self.joint_q[self.coord_idx[..., 2]]
+            c, s = torch.cos(yaw), torch.sin(yaw)
+            world = torch.stack([c * cmd[..., 0] - s * cmd[..., 1], s * cmd[..., 0] + c * cmd[..., 1], cmd[..., 2]], -1)
+            self.target_qd[self.dof_idx] = world
+
+    def step(self, actions: torch.Tensor):
+        a = self._validate(actions)
+        self.last_actions.copy_(self.actions)
+        self.actions.copy_(a)
+        self._apply_actions(a)
+        ev.apply_interval(self)
+        self.sim.step()
+        self.episode_step += 1
+        st = self._gather()
+        E, n = self.num_envs, self.num_robots
+
+        # success rule and terminations
+        self.hold_counter.copy_(term.update_hold_counter(self.hold_counter, st.in_tolerance))
+        success = term.success(self.hold_counter, self.spec.success.hold_steps)
+        if self.num_joints:
+            tf = self.sim.terrain_forces().norm(dim=-1)  # (E, n, B)
+            illegal = tf[..., self._illegal_local]
+            contact = tf[..., self._feet_local] > term.CONTACT_FORCE_THRESHOLD
+        else:
+            illegal = st.base_pos.new_zeros(E, n, 0)
+            contact = self.feet_contact
+        g_z = quat_rotate_inverse(st.base_quat, torch.tensor([0.0, 0.0, -1.0], device=self.device).expand_as(st.base_pos))[..., 2]
+        fall = term.fallen(illegal, g_z) & ~success
+        time_out = (self.episode_step >= self.max_episode_steps) & ~success & ~fall
+        nonfinite = self.sim.nonfinite_worlds()
+
+        # rewards
+        dist = (st.object_pos[:, :2] - self.target_pos[:, :2]).norm(dim=-1)
+        progress = torch.where(self.progress_enabled, (self.prev_distance - dist) / self.dt, 0.0)
+        self.prev_distance.copy_(dist)
+        first_contact = contact & ~self.feet_contact
+        air_at_touchdown = self.feet_air.clone()
+        self.feet_air.copy_(torch.where(contact, 0.0, self.feet_air + self.dt))
+        self.feet_contact.copy_(contact)
+        if self.num_joints:
+            torque = (self._ke * (self.target_q[self.coord_idx] - self.joint_q[self.coord_idx])
+                      - self._kd * st.joint_vel).clamp(-self._effort, self._effort)
+            acc = (st.joint_vel - self.prev_joint_vel) / self.dt
+            self.prev_joint_vel.copy_(st.joint_vel)
+        else:
+            torque = acc = st.joint_vel
+        base_height = st.base_pos[..., 2] - self.scene.height_at(st.base_pos[..., :2])
+        inputs = rew.RewardInputs(
+            state=st, action=self.actions, last_action=self.last_actions, joint_acc=acc, joint_torque=torque,
+            base_height=base_height, feet_first_contact=first_contact, feet_air_time=air_at_touchdown,
+            progress=progress, success_event=success, fall_event=fall, progress_enabled=self.progress_enabled.clone(),
+            remaining_steps=(self.max_episode_steps - self.episode_step).clamp(min=0),
+            coverage_radius=self.coverage_radius, dt=self.dt)
+        terms = rew.weighted(rew.compute_terms(inputs, self.reward_cfg), self.reward_cfg, self.dt)
+        reward = torch.stack(list(terms.values()), dim=0).sum(dim=0)  # (E, n)
+        self.progress_enabled &= ~success
+        for k, v in terms.items():
+            self.episode_sums[k] += v.mean(dim=1)
+        self.episode_return += reward.mean(dim=1)
+
+        obs, bad_obs = self._observe(st)
+        broken = nonfinite | bad_obs
+        reward = torch.where(broken[:, None], 0.0, reward)
+        terminated = success | fall | broken
+        done = terminated | time_out
+        info = self._episode_bookkeeping(done, success, fall, time_out, broken)
+        info["time_outs"] = time_out
+        info["reward_terms"] = {k: v.mean(dim=1) for k, v in terms.items()}
+        # auto-reset: observations of reset worlds are those of their new episode (rsl-rl / Isaac Lab convention)
+        self._reset_worlds(done)
+        obs_new, _ = self._observe(self._gather())
+        obs = {k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), obs_new[k], v) for k, v in obs.items()}
+        for k in obs:
+            obs[k] = obs[k].nan_to_num(0.0, 0.0, 0.0)  # a broken world's last observation never reaches a learner
+        return obs, reward, terminated, time_out, info
+
+    def _episode_bookkeeping(self, done, success, fall, time_out, broken) -> dict:
+        d = done.float()
+        self.nan_resets += broken.sum()
+        self.episodes_done += done.sum()
+        self.episodes_succeeded += success.sum()
+        if self._log_age >= self.log_window:
+            for v in self._log_sums.values():
+                v.zero_()
+            self._log_count.zero_()
+            self._log_age = 0
+        self._log_age += 1
+        self._log_count += d.sum()
+        for k, v in self.episode_sums.items():
+            self._log_sums[k] += (v * d).sum()
+        self._log_sums["success"] += success.float().sum()
+        self._log_sums["fall"] += fall.float().sum()
+        self._log_sums["time_out"] += time_out.float().sum()
+        self._log_sums["return"] += (self.episode_return * d).sum()
+        cnt = self._log_count.clamp(min=1.0)
+        log = {f"Episode_Reward/{k}": self._log_sums[k] / cnt for k in rew.WEIGHTS}
+        log["Metrics/success_rate"] = self._log_sums["success"] / cnt
+        log["Metrics/fall_rate"] = self._log_sums["fall"] / cnt
+        log["Metrics/time_out_rate"] = self._log_sums["time_out"] / cnt
+        log["Metrics/episode_return"] = self._log_sums["return"] / cnt
+        log["Metrics/nan_resets"] = self.nan_resets.float()
+        return {"log": log, "episode_done": done, "episode_success": success & done,
+                "episode_length": self.episode_step.clone(), "nan_resets": self.nan_resets}
+
+    def close(self):
+        self._closed = True
+
+    # convenience for tests and scripts ---------------------------------------------------------------------------
+    def zero_actions(self) -> torch.Tensor:
+        return torch.zeros(self.num_envs, self.num_robots, self.action_dim, device=self.device)
