@@ -11,3 +11,6 @@ python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R -
 for t in $T; do for r in $R; do for w in $W; do
   (cd benchmarks/reference_probe && PROBE_R=$r PROBE_TERRAIN=$t PROBE_GAP=0.02 timeout 200 python3 gpu_probe.py mjwarp_nc_il:$w:$r:$t 2>&1 | grep -E "RESULT|FAILED" | tee -a "$OUT/probe_$TAG.log")
 done; done; done
+if [ -n "${ENV_BENCH:-}" ]; then
+  python3 benchmarks/env_throughput.py --device cuda --worlds 4096 --robots $R --terrain flat --out "$OUT/env_$TAG.json" 2>&1 | grep -E "RESULT|Error|error" | cut -c1-600
+fi

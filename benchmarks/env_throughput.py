@@ -1,0 +1,67 @@
+"""Full env step throughput (random actions; observations, rewards, terminations and resets included) next to the
+physics-only throughput of the same scene in the same process, on one device.
+
+    python benchmarks/env_throughput.py --device cuda --worlds 4096 --robots 1 2 3 --out benchmarks/results/env.json
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import torch
+import warp as wp
+
+from conquer_sim.check import hold_pose
+from conquer_sim.env import PushEnv
+from conquer_sim.tasks import make_task
+
+TASK_FOR = {1: ("cube", (1.0, 1.0, 0.8), 5.0), 2: ("cuboid", (2.0, 1.0, 0.6), 20.0), 3: ("cuboid", (2.4, 1.2, 0.6), 30.0)}
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--device", default="cuda")
+    p.add_argument("--worlds", type=int, default=4096)
+    p.add_argument("--robots", type=int, nargs="+", default=[1, 2, 3])
+    p.add_argument("--terrain", default="flat")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--out", default=None)
+    a = p.parse_args()
+    wp.config.quiet = True
+    results = []
+    for r in a.robots:
+        shape, size, mass = TASK_FOR[r]
+        spec = make_task(r, shape, size, mass, a.terrain)
+        phys = hold_pose(spec, a.worlds, 1.0, a.device, timed_steps=a.steps)
+        env = PushEnv(spec, num_envs=a.worlds, device=a.device)
+        g = torch.Generator(device=env.device).manual_seed(0)
+        acts = [torch.randn(env.num_envs, env.num_robots, env.action_dim, generator=g, device=env.device) * 0.3
+                for _ in range(8)]
+        for k in range(20):  # warm-up: graph capture, caches
+            env.step(acts[k % 8])
+        wp.synchronize_device(env.sim.device)
+        t0 = time.perf_counter()
+        for k in range(a.steps):
+            env.step(acts[k % 8])
+        wp.synchronize_device(env.sim.device)
+        dt = time.perf_counter() - t0
+        rate = a.steps * a.worlds / dt
+        rep = {"task": spec.task_id, "num_robots": r, "num_envs": a.worlds, "terrain": a.terrain,
+               "device": str(env.device), "device_name": phys["device_name"], "steps": a.steps,
+               "env_steps_per_s": round(rate, 1), "robot_steps_per_s": round(rate * r, 1),
+               "physics_only_steps_per_s": phys["control_steps_per_s"],
+               "ratio_to_physics": round(rate / phys["control_steps_per_s"], 3),
+               "nan_resets": int(env.nan_resets), "episodes_done": int(env.episodes_done)}
+        print("RESULT", json.dumps(rep), flush=True)
+        results.append(rep)
+        if a.out:
+            os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
+            json.dump({"benchmark": "env_throughput", "results": results}, open(a.out, "w"), indent=1)
+        del env
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

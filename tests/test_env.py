@@ -1,0 +1,163 @@
+"""PushEnv on CPU: shapes, success after exactly 50 steps, a scripted point robot pushing to the goal, per-world
+reset, bad input, NaN isolation and the rsl-rl adapter."""
+
+import math
+
+import pytest
+import torch
+
+from conquer_sim.env import PushEnv
+from conquer_sim.rsl import RslPushEnv
+
+
+@pytest.fixture(scope="module")
+def point_env():
+    env = PushEnv("1d-cube-flat-point", num_envs=2, device="cpu", seed=1)
+    yield env
+
+
+@pytest.fixture(scope="module")
+def go2_team_env():
+    return PushEnv("2d-cuboid-flat", num_envs=2, device="cpu", seed=2)
+
+
+def test_go2_team_observation_shapes(go2_team_env):
+    env = go2_team_env
+    obs, r, te, tr, info = env.step(env.zero_actions())
+    assert obs["policy"].shape == (2, 2, 290) and obs["self"].shape == (2, 2, 236)
+    assert obs["ally"].shape == (2, 2, 1, 25) and obs["goal"].shape == (2, 2, 29)
+    assert r.shape == (2, 2) and te.shape == (2,) and tr.shape == (2,)
+    assert set(k.split("/")[1] for k in info["log"] if k.startswith("Episode_Reward/")) >= {"alive", "robot_falling"}
+    # flat vector = [self, ally, goal]
+    assert torch.equal(obs["policy"][..., :236], obs["self"]) and torch.equal(obs["policy"][..., -29:], obs["goal"])
+
+
+def test_bad_actions_raise(go2_team_env):
+    env = go2_team_env
+    with pytest.raises(ValueError, match="shape"):
+        env.step(torch.zeros(2, 2, 3))
+    with pytest.raises(TypeError, match="floating"):
+        env.step(torch.zeros(2, 2, 12, dtype=torch.long))
+    with pytest.raises(TypeError):
+        env.step([[0.0] * 12] * 4)
+    with pytest.raises(ValueError, match="meta"):
+        env.step(torch.zeros(2, 2, 12, device="meta"))
+    bad = env.zero_actions()
+    bad[0, 1, 3] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(bad)
+
+
+def test_success_fires_after_exactly_50_steps_and_resets_on_leaving(point_env):
+    env = point_env
+    env.reset()
+    obj = env.body_q[env.object_ids, :3]
+    env.target_pos.copy_(obj)  # the object already sits on its target, nobody moves
+    env.prev_distance.zero_()
+    for k in range(49):
+        _, _, te, _, info = env.step(env.zero_actions())
+        assert not te.any(), k
+    assert (env.hold_counter == 49).all()
+    _, r, te, _, info = env.step(env.zero_actions())
+    assert te.all() and info["episode_success"].all()
+    # the success step pays maintain_box + task_success (+20 + 10) to every robot
+    assert (r > 29.0).all()
+    assert float(info["log"]["Metrics/success_rate"]) == 1.0
+    # after the auto-reset the counter restarts; an object off target keeps it at 0
+    assert (env.hold_counter == 0).all()
+    env.target_pos[:, 0] += 5.0
+    env.step(env.zero_actions())
+    assert (env.hold_counter == 0).all()
+
+
+def _scripted_push(env):
+    """Go behind the object (seen from the target), then push it toward the target."""
+    base = env.body_q[env.base_ids]  # (E, n, 7)
+    obj = env.body_q[env.object_ids, :2]
+    to_tgt = env.target_pos[:, :2] - obj
+    dir_t = to_tgt / to_tgt.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    standoff = 1.0
+    approach = obj - dir_t * standoff  # (E, 2)
+    pos = base[:, 0, :2]
+    rel = pos - obj
+    along = -(rel * dir_t).sum(-1, keepdim=True)  # distance behind the object's centre
+    lateral_err = -(rel + along * dir_t)  # back onto the push line through the centre
+    behind = along[:, 0] > 0.6
+    aligned = behind & (lateral_err.norm(dim=-1) < 0.3)
+    # detour around the object when not behind it: aim for a point beside and behind it first
+    side = torch.stack([-dir_t[:, 1], dir_t[:, 0]], -1)
+    side_pt = obj + side * 1.3 * torch.sign((rel * side).sum(-1, keepdim=True) + 1e-3) - dir_t * 1.0
+    v_world = torch.where(aligned[:, None], dir_t * 1.0 + 2.0 * lateral_err,
+                          2.0 * (torch.where(behind[:, None], approach, side_pt) - pos))
+    yaw = torch.atan2(2 * (base[:, 0, 6] * base[:, 0, 5] + base[:, 0, 3] * base[:, 0, 4]),
+                      1 - 2 * (base[:, 0, 4] ** 2 + base[:, 0, 5] ** 2))
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    vx, vy = c * v_world[:, 0] + s * v_world[:, 1], -s * v_world[:, 0] + c * v_world[:, 1]
+    des_yaw = torch.atan2(dir_t[:, 1], dir_t[:, 0])
+    dyaw = torch.atan2(torch.sin(des_yaw - yaw), torch.cos(des_yaw - yaw))
+    a = torch.stack([vx, vy, dyaw * 2.0], -1).clamp(-1, 1)
+    near = to_tgt.norm(dim=-1) < 0.15  # close enough: stop pushing and let the hold counter run
+    a = torch.where(near[:, None], a * 0.0, a)
+    return a[:, None, :]
+
+
+def test_scripted_point_robot_pushes_object_to_goal(point_env):
+    env = point_env
+    env.reset()
+    succeeded = torch.zeros(env.num_envs, dtype=torch.bool)
+    progress = torch.zeros(env.num_envs)
+    for _ in range(env.max_episode_steps):
+        _, _, _, _, info = env.step(_scripted_push(env))
+        progress += info["reward_terms"]["box_to_target_progress"]
+        succeeded |= info["episode_success"]
+        if succeeded.all():
+            break
+    assert succeeded.all(), "the scripted pusher should finish inside one episode"
+    assert (progress > 0).all()  # progress pays while the object approaches its target
+
+
+def test_reset_of_one_world_leaves_the_others_untouched(point_env):
+    env = point_env
+    env.reset()
+    for _ in range(5):
+        env.step(_scripted_push(env))
+    bodies_per_world = env.scene.bodies_per_world
+    before = env.body_q.clone().view(env.num_envs, bodies_per_world, 7)
+    steps_before = env.episode_step.clone()
+    env._reset_worlds(torch.tensor([True, False]))
+    after = env.body_q.view(env.num_envs, bodies_per_world, 7)
+    assert torch.equal(after[1], before[1]) and int(env.episode_step[1]) == int(steps_before[1])
+    assert not torch.equal(after[0], before[0]) and int(env.episode_step[0]) == 0
+
+
+def test_nan_in_one_world_resets_only_that_world(point_env):
+    env = point_env
+    env.reset()
+    env.step(env.zero_actions())
+    n0 = int(env.nan_resets)
+    env.joint_qd[env.scene.robot_dof_start[0, 0]] = float("nan")
+    obs, r, te, tr, info = env.step(env.zero_actions())
+    assert int(info["nan_resets"]) == n0 + 1
+    assert te[0] and not te[1]
+    assert torch.isfinite(obs["policy"]).all() and torch.isfinite(r).all()
+    assert int(env.episode_step[1]) == 2 and int(env.episode_step[0]) == 0
+
+
+def test_step_after_close_raises():
+    env = PushEnv("1d-cube-flat-point", num_envs=1, device="cpu")
+    env.close()
+    with pytest.raises(RuntimeError, match="close"):
+        env.step(env.zero_actions())
+
+
+def test_rsl_adapter_flattens_agents(go2_team_env):
+    vec = RslPushEnv(go2_team_env)
+    assert vec.num_envs == 4 and vec.num_actions == 12
+    td = vec.get_observations()
+    assert td["policy"].shape == (4, 290) and td["critic"].shape[0] == 4
+    # agent one-hot at the end of the critic row
+    assert torch.equal(td["critic"][:, -2:], torch.eye(2).repeat(2, 1))
+    td, rew, dones, extras = vec.step(torch.zeros(4, 12))
+    assert rew.shape == (4,) and dones.shape == (4,) and extras["time_outs"].shape == (4,)
+    assert "Metrics/success_rate" in extras["log"]
+    assert math.isfinite(float(rew.sum()))
