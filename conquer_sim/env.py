@@ -13,7 +13,6 @@ import math
 
 import numpy as np
 import torch
-import warp as wp
 
 from . import assets
 from .embodiment import HEIGHT_SCAN_POINTS, get_embodiment

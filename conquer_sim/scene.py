@@ -139,10 +139,9 @@ def build_scene(spec: TaskSpec, num_envs: int, device: str | None = None,
                                                 mu=spec.terrain.dynamic_friction)
     robot = robot_template(spec, shape_cfg)
     obj = assets.object_builder(spec.object, mu=spec.terrain.dynamic_friction)
-    for b in (obj,):
-        for s in range(b.shape_count):
-            b.shape_material_ke[s], b.shape_material_kd[s] = settings.contact_ke, settings.contact_kd
-            b.shape_margin[s] = settings.margin
+    for k in range(obj.shape_count):  # USD-loaded colliders: the solver's contact stiffness and margin
+        obj.shape_material_ke[k], obj.shape_material_kd[k] = settings.contact_ke, settings.contact_kd
+        obj.shape_margin[k] = settings.margin
 
     poses = spawn_layout(spec)
     lift = spec.terrain.noise_range[1] if rough else 0.0
