@@ -42,6 +42,64 @@ def _cmd_check_env(args) -> int:
     return 0 if ok else 1
 
 
+def _quiet_warp() -> None:
+    import os
+
+    if not os.environ.get("CONQUER_VERBOSE"):
+        import warp as wp
+
+        wp.config.quiet = True
+
+
+def _cmd_train(args) -> int:
+    from .mappo import MappoConfig
+    from .train import BASE_MIX, TrainConfig, train
+
+    _quiet_warp()
+    mode = args.mode or ("adapter" if args.backbone else "base")
+    tasks = tuple(args.task) if args.task else (BASE_MIX if mode == "base" else None)
+    if not tasks:
+        print("conquer train: --task is required unless --mode base (which defaults to the mix "
+              f"{', '.join(BASE_MIX)})", file=sys.stderr)
+        return 2
+    mappo = MappoConfig(save_interval=args.save_interval)
+    if args.rollout:
+        mappo = mappo.replace(num_steps_per_env=args.rollout)
+    cfg = TrainConfig(tasks=tasks, mode=mode, num_envs=args.num_envs, iterations=args.iterations, seed=args.seed,
+                      device=args.device, backbone=args.backbone, init_skill=args.init, eval_every=args.eval_every,
+                      eval_episodes=args.eval_episodes, eval_initial=args.eval_initial, mappo=mappo)
+    out = args.out or f"runs/{'+'.join(tasks)}-{mode}-s{args.seed}"
+    summary = train(cfg, out, resume=args.resume)
+    keys = ("task", "mode", "card", "iterations", "env_steps", "env_steps_per_s", "collect_share", "final_sr",
+            "wall_s", "backbone_hash")
+    print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
+    print(f"run directory: {out}  (skill: {out}/skill.safetensors; TensorBoard: tensorboard --logdir {out})")
+    return 0
+
+
+def _cmd_eval(args) -> int:
+    from .train import evaluate_skill
+
+    _quiet_warp()
+    r = evaluate_skill(args.skill, args.task, args.episodes, args.device, args.seed, args.backbone)
+    if args.json:
+        print(json.dumps(r, indent=1))
+    else:
+        lo, hi = r["ci95"]
+        print(f"{args.task}: SR {r['sr']:.3f} ({r['successes']}/{r['episodes']}), 95% CI [{lo:.3f}, {hi:.3f}], "
+              f"mean return {r['mean_return']:.3f}")
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from .train import export_skill
+
+    out = args.out or str(__import__("pathlib").Path(args.skill).with_name("export"))
+    r = export_skill(args.skill, args.task, out, args.backbone)
+    print(json.dumps(r, indent=1))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="conquer", description="Conquer on Newton: multi-Go2 push-to-goal skills.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -58,6 +116,44 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--device", default="cpu", help="'cpu' or 'cuda' (or 'cuda:N')")
     c.add_argument("--json", action="store_true", help="print the report as JSON")
     c.set_defaults(func=_cmd_check_env)
+
+    tr = sub.add_parser("train", help="train a backbone (--mode base) or a skill adapter with MAPPO")
+    tr.add_argument("--task", action="append", help="task id; repeat for a multi-task batch (base mode default: "
+                                                     "1d-cube-flat, 2d-cuboid-flat, 3d-cuboid-flat)")
+    tr.add_argument("--mode", choices=["base", "adapter", "full", "head"],
+                    help="base: train theta + LocHead; adapter: LoRA + LocHead on a frozen --backbone; full: "
+                         "everything; head: LocHead only (default: adapter with --backbone, else base)")
+    tr.add_argument("--backbone", help="backbone.safetensors to train on (required unless --mode base)")
+    tr.add_argument("--init", help="skill.safetensors to initialise the adapter from (transfer)")
+    tr.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
+    tr.add_argument("--iterations", type=int, default=500, help="PPO iterations (default 500, the paper's budget)")
+    tr.add_argument("--rollout", type=int, help="steps per env per iteration (default 48, the paper's)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--device", default="cpu", help="'cpu' or 'cuda' (torchrun sets cuda:LOCAL_RANK itself)")
+    tr.add_argument("--out", help="run directory (default runs/<task>-<mode>-s<seed>)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    tr.add_argument("--eval-every", type=int, default=0, help="iterations between held-out evaluations (0: end)")
+    tr.add_argument("--eval-episodes", type=int, default=128, help="held-out episodes per evaluation")
+    tr.add_argument("--eval-initial", action="store_true", help="also evaluate before training")
+    tr.add_argument("--save-interval", type=int, default=50, help="iterations between checkpoints")
+    tr.set_defaults(func=_cmd_train)
+
+    e = sub.add_parser("eval", help="success rate of a skill on a task, with a 95%% confidence interval")
+    e.add_argument("--skill", required=True, help="skill.safetensors (its backbone.safetensors beside it)")
+    e.add_argument("--task", required=True)
+    e.add_argument("--episodes", type=int, default=128, help="parallel episodes, one each")
+    e.add_argument("--seed", type=int, default=10_000, help="evaluation seed (fixed for comparable numbers)")
+    e.add_argument("--backbone", help="backbone file (default: backbone.safetensors beside the skill)")
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=_cmd_eval)
+
+    x = sub.add_parser("export", help="write TorchScript and ONNX of a skill's merged policy, checked against torch")
+    x.add_argument("--skill", required=True)
+    x.add_argument("--task", required=True, help="task whose team size fixes the input width")
+    x.add_argument("--backbone", help="backbone file (default: beside the skill)")
+    x.add_argument("--out", help="output directory (default: export/ beside the skill)")
+    x.set_defaults(func=_cmd_export)
     return p
 
 
@@ -67,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except KeyError as e:  # unknown task ids carry their close matches
         print(f"conquer: {e.args[0]}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError, FileExistsError) as e:  # bad input: the message names the fix
+        print(f"conquer {args.command}: {e}", file=sys.stderr)
         return 2
 
 

@@ -71,3 +71,18 @@ def get_embodiment(name: str) -> Embodiment:
         return EMBODIMENTS[name]
     except KeyError:
         raise KeyError(f"unknown embodiment {name!r}; known: {sorted(EMBODIMENTS)}") from None
+
+
+TEAM_OBJECT_DIM = 18
+"""Object/target part of the critic's team state: offset to target 3, linear velocity 3, angular velocity 3,
+orientation quaternion 4, mass 1, half extents 3, hold indicator 1 (see `mdp.observations.team_state`)."""
+
+
+def team_robot_dim(embodiment: Embodiment) -> int:
+    """Per-robot part of the team state: the self token, position relative to the object 3, heading cos and sin."""
+    return embodiment.self_dim + 5
+
+
+def team_dim(embodiment: Embodiment, num_robots: int) -> int:
+    """Width of the centralized team state of an n-robot world."""
+    return num_robots * team_robot_dim(embodiment) + TEAM_OBJECT_DIM

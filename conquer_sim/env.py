@@ -137,11 +137,12 @@ class PushEnv:
         self.nan_resets = f((), dtype=torch.long, device=dev)
         self.episodes_done = f((), dtype=torch.long, device=dev)
         self.episodes_succeeded = f((), dtype=torch.long, device=dev)
-        self._log_sums = {k: f((), device=dev) for k in list(rew.WEIGHTS) + ["success", "fall", "time_out", "return"]}
+        self._log_keys = list(rew.WEIGHTS) + ["success", "fall", "time_out", "return"]
+        self._log_sums = f(len(self._log_keys), device=dev)
         self._log_count = f((), device=dev)
-        self._log_age = 0
-        self.log_window = 48
-        """Control steps over which `info['log']` running means are accumulated (one rsl-rl rollout)."""
+        self.log_decay = 0.99
+        """Per-control-step decay of the finished-episode statistics in `info['log']`: an exponentially weighted
+        mean over recent episode ends (time constant ~100 steps), with no host sync and no empty windows."""
         self.push_timer = f(E, device=dev)
 
     # ------------------------------------------------------------------------------------------------------------
@@ -340,25 +341,18 @@ class PushEnv:
         self.nan_resets += broken.sum()
         self.episodes_done += done.sum()
         self.episodes_succeeded += success.sum()
-        if self._log_age >= self.log_window:
-            for v in self._log_sums.values():
-                v.zero_()
-            self._log_count.zero_()
-            self._log_age = 0
-        self._log_age += 1
-        self._log_count += d.sum()
-        for k, v in self.episode_sums.items():
-            self._log_sums[k] += (v * d).sum()
-        self._log_sums["success"] += success.float().sum()
-        self._log_sums["fall"] += fall.float().sum()
-        self._log_sums["time_out"] += time_out.float().sum()
-        self._log_sums["return"] += (self.episode_return * d).sum()
-        cnt = self._log_count.clamp(min=1.0)
-        log = {f"Episode_Reward/{k}": self._log_sums[k] / cnt for k in rew.WEIGHTS}
-        log["Metrics/success_rate"] = self._log_sums["success"] / cnt
-        log["Metrics/fall_rate"] = self._log_sums["fall"] / cnt
-        log["Metrics/time_out_rate"] = self._log_sums["time_out"] / cnt
-        log["Metrics/episode_return"] = self._log_sums["return"] / cnt
+        ends = torch.stack([(v * d).sum() for v in self.episode_sums.values()]
+                           + [success.float().sum(), fall.float().sum(), time_out.float().sum(),
+                              (self.episode_return * d).sum()])
+        self._log_sums.mul_(self.log_decay).add_(ends)
+        self._log_count.mul_(self.log_decay).add_(d.sum())
+        means = self._log_sums / self._log_count.clamp(min=1e-6)
+        named = dict(zip(self._log_keys, means.unbind()))
+        log = {f"Episode_Reward/{k}": named[k] for k in rew.WEIGHTS}
+        log["Metrics/success_rate"] = named["success"]
+        log["Metrics/fall_rate"] = named["fall"]
+        log["Metrics/time_out_rate"] = named["time_out"]
+        log["Metrics/episode_return"] = named["return"]
         log["Metrics/nan_resets"] = self.nan_resets.float()
         return {"log": log, "episode_done": done, "episode_success": success & done,
                 "episode_length": self.episode_step.clone(), "nan_resets": self.nan_resets}

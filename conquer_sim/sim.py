@@ -10,6 +10,7 @@ import numpy as np
 import torch
 import warp as wp
 
+import mujoco_warp as mjw
 import newton
 from newton.sensors import SensorContact
 
@@ -44,6 +45,10 @@ class Simulator:
             model, solver="newton", use_mujoco_contacts=False, nconmax=self.nconmax, njmax=self.njmax,
             iterations=st.iterations, ls_iterations=st.ls_iterations, cone=st.cone, integrator=st.integrator,
             impratio=st.impratio)
+        # Line-search exhaustion is a benign accuracy note that mujoco_warp would print from the kernel every step;
+        # keep counting it through the OVERFLOW observable but silence the print.
+        opt = self.solver.mjw_model.opt
+        opt.warn_overflow = int(opt.warn_overflow) & ~int(mjw.OverflowType.LS_ITERATIONS)
         self.pipeline = newton.CollisionPipeline(model, rigid_contact_max=self.solver.get_max_contact_count(),
                                                  soft_contact_max=0)
         self.contacts = self.pipeline.contacts()

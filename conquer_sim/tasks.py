@@ -352,6 +352,10 @@ register(make_task(4, "cuboid", (2.10, 1.40, 0.50), 60.0, "flat", task_id="4d-cu
 for _tid in CANONICAL_TASK_IDS:
     _base = REGISTRY[_tid]
     register(_base.replace(task_id=f"{_tid}-point", embodiment="point", canonical=False))
+    # "-mini": the same scene with the target 1 m away and 8 s episodes, so a 2-core CPU learns it in minutes
+    # (the CPU learning tests and the default `conquer stream`).
+    register(_base.replace(task_id=f"{_tid}-point-mini", embodiment="point", canonical=False, episode_length_s=8.0,
+                           target=dataclasses.replace(_base.target, radius=1.0, half_range=1.0), num_envs=64))
 
 _VARIANT_RE = re.compile(
     r"^(?P<n>[1-4])d-(?P<shape>cube|cuboid|tri)-(?P<terrain>flat|rough)"

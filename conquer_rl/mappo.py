@@ -1,0 +1,105 @@
+"""MAPPO on rsl-rl-lib: the paper's PPO settings, the SAG actor / team critic plugged in through `class_name`, and a
+runner that loads checkpoints with `weights_only=True` and refuses ones of another layout with a clear message.
+
+With the agents-in-batch env views of `conquer_sim.rsl`, rsl-rl's PPO is parameter-shared MAPPO: per-robot ratios
+and clipping, per-robot GAE from the agent-indexed V(s, i), advantages normalised over all robots.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+
+import torch
+from rsl_rl.runners import OnPolicyRunner
+
+from .modules.critic import TeamCritic
+from .modules.sag import LORA_TARGETS, TRAIN_MODES, SAGActor
+
+
+@dataclass
+class MappoConfig:
+    """PPO settings: the paper's table where it speaks, Isaac Lab's Go2 rsl-rl defaults where it is silent."""
+
+    num_steps_per_env: int = 48
+    """Rollout length per iteration (paper)."""
+    num_learning_epochs: int = 4
+    """PPO epochs (paper)."""
+    num_mini_batches: int = 4
+    """Isaac Lab Go2 default."""
+    learning_rate: float = 3e-4
+    """Paper."""
+    clip_param: float = 0.2
+    """Paper."""
+    value_loss_coef: float = 1.0
+    """Paper."""
+    entropy_coef: float = 1e-5
+    """Paper."""
+    gamma: float = 0.99
+    lam: float = 0.95
+    schedule: str = "adaptive"
+    desired_kl: float = 0.01
+    max_grad_norm: float = 1.0
+    init_std: float = 1.0
+    """Initial action std (Isaac Lab Go2 default); a fresh adapter copies the backbone's std instead."""
+    save_interval: int = 50
+    """Iterations between rsl-rl checkpoints."""
+
+    def replace(self, **kw) -> "MappoConfig":
+        return dataclasses.replace(self, **kw)
+
+
+def train_cfg(embodiment: str, layout: dict, mode: str, cfg: MappoConfig = MappoConfig(),
+              lora_targets=LORA_TARGETS, logger: str = "tensorboard") -> dict:
+    """The rsl-rl `train_cfg` dict for an `OnPolicyRunner`."""
+    if mode not in TRAIN_MODES:
+        raise ValueError(f"mode {mode!r}: use one of {TRAIN_MODES}")
+    return {
+        "num_steps_per_env": cfg.num_steps_per_env, "save_interval": cfg.save_interval, "logger": logger,
+        "check_for_nan": False,  # the env resets and counts NaN worlds itself (no host sync per step)
+        "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
+        "actor": {"class_name": SAGActor, "embodiment": embodiment, "ally_slots": layout["ally_slots"],
+                  "mode": mode, "lora_targets": tuple(lora_targets),
+                  "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std,
+                                       "std_type": "scalar"}},
+        "critic": {"class_name": TeamCritic, "embodiment": embodiment, "robot_slots": layout["robot_slots"]},
+        "algorithm": {"class_name": "PPO", "num_learning_epochs": cfg.num_learning_epochs,
+                      "num_mini_batches": cfg.num_mini_batches, "clip_param": cfg.clip_param, "gamma": cfg.gamma,
+                      "lam": cfg.lam, "value_loss_coef": cfg.value_loss_coef, "entropy_coef": cfg.entropy_coef,
+                      "learning_rate": cfg.learning_rate, "max_grad_norm": cfg.max_grad_norm,
+                      "schedule": cfg.schedule, "desired_kl": cfg.desired_kl},
+    }
+
+
+class ConquerRunner(OnPolicyRunner):
+    """`OnPolicyRunner` whose checkpoints load with `weights_only=True` and whose layout errors say what differs."""
+
+    @property
+    def actor(self) -> SAGActor:
+        return self.alg.get_policy()
+
+    @property
+    def critic(self) -> TeamCritic:
+        return self.alg._raw_critic
+
+    def load(self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None):
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"checkpoint {path} does not exist")
+        try:
+            loaded = torch.load(path, weights_only=True, map_location=map_location or self.device)
+        except Exception as e:  # noqa: BLE001 - torch raises several types for a corrupted archive
+            raise ValueError(f"checkpoint {path} is corrupted or not an rsl-rl checkpoint ({type(e).__name__}: "
+                             f"{str(e)[:200]})") from None
+        for key, model in (("actor_state_dict", self.alg._raw_actor), ("critic_state_dict", self.alg._raw_critic)):
+            own = model.state_dict()
+            theirs = loaded.get(key, {})
+            diff = [k for k in own if k not in theirs or theirs[k].shape != own[k].shape]
+            if diff:
+                k = diff[0]
+                got = tuple(theirs[k].shape) if k in theirs else "missing"
+                raise ValueError(f"checkpoint {path} has another model layout ({key}: {k} is {got}, this model needs "
+                                 f"{tuple(own[k].shape)}); it was made for another task, team size or embodiment")
+        if self.alg.load(loaded, load_cfg, strict):
+            self.current_learning_iteration = loaded["iter"]
+        return loaded.get("infos")

@@ -1,0 +1,352 @@
+"""`conquer train / eval / export`: MAPPO runs over Newton push envs, held-out evaluation, merged-policy export.
+
+A run directory holds `config.json`, TensorBoard events (rsl-rl's losses plus one curve per reward term and SR),
+rsl-rl checkpoints `model_<it>.pt`, `backbone.safetensors` (theta the run used or trained), `skill.safetensors`
+and `summary.json` (task, card, iterations, env_steps, env_steps_per_s with collection and update halves, the SR
+of every evaluation, final_sr, wall_s). The simulator is reached only through `conquer_sim`'s public API, imported
+lazily so that `conquer --help` stays instant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from .mappo import ConquerRunner, MappoConfig, train_cfg
+from .modules.sag import TRAIN_MODES, SAGActor
+from .skills import backbone_hash, load_backbone, load_skill, read_artifact, save_backbone, save_skill, SKILL_FORMAT
+
+BASE_MIX = ("1d-cube-flat", "2d-cuboid-flat", "3d-cuboid-flat")
+"""Default task mix for base training of theta: flat tasks with 1, 2 and 3 robots (the paper does not say how
+theta was trained; its zero-shot column implies a multi-robot mix)."""
+NCCL_SAFE_ENV = {"NCCL_NVLS_ENABLE": "0", "TORCH_SYMM_MEM_DISABLE_MULTICAST": "1", "NVSHMEM_DISABLE_NVLS": "1"}
+
+
+@dataclass
+class TrainConfig:
+    tasks: tuple[str, ...]
+    """Task ids; several make a multi-task batch (base training)."""
+    mode: str = "base"
+    num_envs: int | None = None
+    """Worlds per task (default: the task's own count)."""
+    iterations: int = 500
+    seed: int = 0
+    device: str = "cpu"
+    backbone: str | None = None
+    """Backbone file (required unless mode is 'base')."""
+    init_skill: str | None = None
+    """Skill file to initialise the adapter from (transfer)."""
+    eval_every: int = 0
+    """Iterations between held-out evaluations (0: only at the end)."""
+    eval_episodes: int = 128
+    eval_seed: int = 10_000
+    eval_initial: bool = False
+    """Also evaluate the policy before the first iteration (the untrained / transferred starting point)."""
+    mappo: MappoConfig = field(default_factory=MappoConfig)
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["tasks"] = list(self.tasks)
+        return d
+
+
+# --------------------------------------------------------------------------------------------------------------
+def card_name(device: str) -> str:
+    if str(device).startswith("cuda") and torch.cuda.is_available():
+        return torch.cuda.get_device_name(torch.device(device))
+    return f"cpu ({os.cpu_count()} cores)"
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def _latest_checkpoint(out: Path) -> Path | None:
+    found = [(int(m.group(1)), p) for p in out.glob("model_*.pt") if (m := re.fullmatch(r"model_(\d+)\.pt", p.name))]
+    return max(found)[1] if found else None
+
+
+def _distributed() -> tuple[int, int, int]:
+    """(world_size, rank, local_rank) from torchrun's environment."""
+    return int(os.getenv("WORLD_SIZE", "1")), int(os.getenv("RANK", "0")), int(os.getenv("LOCAL_RANK", "0"))
+
+
+def make_vec_env(tasks, num_envs: int | None, device: str, seed: int):
+    """The rsl-rl view: one task compact, several tasks padded to the largest team."""
+    from conquer_sim.env import PushEnv
+    from conquer_sim.rsl import MultiTaskVecEnv, RslPushEnv
+    from conquer_sim.tasks import get_task
+
+    envs = [PushEnv(get_task(t), num_envs=num_envs, device=device, seed=seed + 7919 * k) for k, t in enumerate(tasks)]
+    if len({e.embodiment.name for e in envs}) != 1:
+        raise ValueError(f"tasks {list(tasks)} mix embodiments; train one embodiment per backbone")
+    return (RslPushEnv(envs[0]) if len(envs) == 1 else MultiTaskVecEnv(envs)), envs
+
+
+# --------------------------------------------------------------------------------------------------------------
+def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print) -> dict:
+    """Run MAPPO for `cfg`, writing the run directory; returns the summary."""
+    if cfg.mode not in TRAIN_MODES:
+        raise ValueError(f"--mode {cfg.mode!r}: use one of {TRAIN_MODES}")
+    if cfg.mode != "base" and not cfg.backbone:
+        raise ValueError(f"--mode {cfg.mode} trains on a frozen backbone: pass --backbone FILE "
+                         "(make one with `conquer train --mode base`)")
+    world, rank, local_rank = _distributed()
+    device = cfg.device
+    if world > 1:
+        for k, v in NCCL_SAFE_ENV.items():
+            os.environ.setdefault(k, v)
+        device = f"cuda:{local_rank}"
+    out = Path(out_dir)
+    cfg_json = cfg.to_json()
+    if rank == 0:
+        _prepare_out(out, cfg_json, resume)
+
+    torch.manual_seed(cfg.seed + rank)
+    view, envs = make_vec_env(cfg.tasks, cfg.num_envs, device, cfg.seed + 100_003 * rank)
+    emb = envs[0].embodiment.name
+    runner = ConquerRunner(view, train_cfg(emb, view.layout, cfg.mode, cfg.mappo), log_dir=str(out) if rank == 0
+                           else None, device=device)
+    actor, critic = runner.actor, runner.critic
+    if cfg.backbone:
+        load_backbone(cfg.backbone, actor, critic)
+    if cfg.init_skill:
+        load_skill(cfg.init_skill, actor, critic)
+    parent = backbone_hash(actor)
+    timing = {"collect_s": 0.0, "learn_s": 0.0}
+    _time_iterations(runner, timing)
+
+    summary = _load_summary(out) if resume else None
+    if resume:
+        ckpt = _latest_checkpoint(out)
+        if ckpt is not None:
+            runner.load(str(ckpt))
+            runner.current_learning_iteration += 1
+            log(f"resuming {out} from {ckpt.name} (iteration {runner.current_learning_iteration})")
+    summary = summary or {"tasks": list(cfg.tasks), "task": cfg.tasks[0] if len(cfg.tasks) == 1 else "+".join(cfg.tasks),
+                          "mode": cfg.mode, "seed": cfg.seed, "card": card_name(device), "gpus": world,
+                          "num_worlds": sum(e.num_envs for e in envs) * world, "evaluations": [],
+                          "iterations": 0, "env_steps": 0, "train_s": 0.0, "collect_s": 0.0, "learn_s": 0.0,
+                          "wall_s": 0.0}
+    t_start = time.perf_counter()
+    if rank == 0 and cfg.eval_initial and not summary["evaluations"]:
+        ev = {"iteration": 0, "env_steps": 0}
+        ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed))
+        summary["evaluations"].append(ev)
+        log(f"[eval] iteration 0: SR {_fmt_sr(ev)}")
+    worlds = sum(e.num_envs for e in envs) * world
+    chunk = cfg.eval_every or cfg.iterations
+    while runner.current_learning_iteration < cfg.iterations:
+        start_it = runner.current_learning_iteration
+        n = min(chunk, cfg.iterations - start_it)
+        t0 = time.perf_counter()
+        runner.learn(n)
+        if str(device).startswith("cuda"):
+            torch.cuda.synchronize()
+        dt = time.perf_counter() - t0
+        runner.current_learning_iteration = start_it + n
+        summary["iterations"] = start_it + n
+        summary["env_steps"] += n * cfg.mappo.num_steps_per_env * worlds
+        summary["train_s"] += dt
+        summary["collect_s"] += timing["collect_s"]
+        summary["learn_s"] += timing["learn_s"]
+        timing.update(collect_s=0.0, learn_s=0.0)
+        if rank == 0:
+            ev = {"iteration": summary["iterations"], "env_steps": summary["env_steps"]}
+            ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed))
+            summary["evaluations"].append(ev)
+            log(f"[eval] iteration {ev['iteration']}: SR {_fmt_sr(ev)}")
+            _finish_summary(summary, time.perf_counter() - t_start)
+            _save_outputs(out, cfg, actor, critic, parent, summary)
+    if rank == 0 and not summary["evaluations"]:  # resumed after the last iteration: nothing left to train
+        _finish_summary(summary, 0.0)
+    return summary
+
+
+def _prepare_out(out: Path, cfg_json: dict, resume: bool) -> None:
+    cfg_path = out / "config.json"
+    if resume:
+        if not cfg_path.is_file():
+            raise FileNotFoundError(f"--resume: {out} has no config.json (nothing to resume)")
+        old = json.loads(cfg_path.read_text())
+        changed = {k: (old.get(k), v) for k, v in cfg_json.items() if old.get(k) != v and k != "iterations"}
+        if changed:
+            raise ValueError(f"--resume: the config differs from the run in {out}: "
+                             + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in changed.items()))
+    elif out.exists() and any(out.glob("model_*.pt")):
+        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(cfg_path, cfg_json)
+
+
+def _load_summary(out: Path) -> dict | None:
+    p = out / "summary.json"
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def _time_iterations(runner: ConquerRunner, timing: dict) -> None:
+    """Accumulate rsl-rl's per-iteration collection and update times (its logger receives both)."""
+    original = runner.logger.log
+
+    def log(**kw):
+        timing["collect_s"] += kw["collect_time"]
+        timing["learn_s"] += kw["learn_time"]
+        return original(**kw)
+
+    runner.logger.log = log
+
+
+def _finish_summary(summary: dict, wall_s: float) -> None:
+    summary["wall_s"] = summary.get("wall_s", 0.0) + wall_s if "final_sr" in summary else wall_s
+    t = summary["train_s"]
+    summary["env_steps_per_s"] = summary["env_steps"] / t if t else 0.0
+    busy = summary["collect_s"] + summary["learn_s"]
+    summary["collect_share"] = summary["collect_s"] / busy if busy else 0.0
+    evs = summary["evaluations"]
+    summary["sr_curve"] = [[e["iteration"], e["sr"]] for e in evs]
+    summary["final_sr"] = evs[-1]["sr"] if evs else None
+
+
+def _save_outputs(out: Path, cfg: TrainConfig, actor, critic, parent: str, summary: dict) -> None:
+    info = {"tasks": list(cfg.tasks), "iterations": summary["iterations"], "env_steps": summary["env_steps"],
+            "final_sr": summary["final_sr"], "seed": cfg.seed, "init_skill": cfg.init_skill}
+    if cfg.mode == "base":
+        h = save_backbone(out / "backbone.safetensors", actor, critic, info)
+    else:
+        h = parent
+        if Path(cfg.backbone).resolve() != (out / "backbone.safetensors").resolve():
+            shutil.copyfile(cfg.backbone, out / "backbone.safetensors")
+    save_skill(out / "skill.safetensors", actor, critic, backbone=h, info=info)
+    summary["backbone_hash"] = h
+    _write_json(out / "summary.json", summary)
+
+
+def _fmt_sr(ev: dict) -> str:
+    return ", ".join(f"{t} {r['sr']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]" for t, r in ev["per_task"].items())
+
+
+# --------------------------------------------------------------------------------------------------------------
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+@torch.inference_mode()
+def run_episodes(policy, task: str, episodes: int, device: str, seed: int) -> dict:
+    """One episode in each of `episodes` parallel worlds with the deterministic `policy` ((B, D) -> (B, A) means,
+    compact layout); returns successes, SR, its 95% interval and the mean episode return."""
+    from conquer_sim.env import PushEnv
+
+    env = PushEnv(task, num_envs=episodes, device=device, seed=seed)
+    E, n = env.num_envs, env.num_robots
+    obs = env.reset()
+    finished = torch.zeros(E, dtype=torch.bool, device=env.device)
+    success = torch.zeros_like(finished)
+    ret = torch.zeros(E, device=env.device)
+    for _ in range(env.max_episode_steps + 1):
+        actions = policy(obs["policy"].reshape(E * n, -1)).reshape(E, n, -1)
+        obs, rew, _, _, info = env.step(actions)
+        ret += torch.where(finished, 0.0, rew.mean(dim=1))
+        done = info["episode_done"] & ~finished
+        success |= info["episode_success"] & done
+        finished |= done
+        if bool(finished.all()):
+            break
+    env.close()
+    k = int(success.sum())
+    lo, hi = wilson_interval(k, E)
+    return {"sr": k / E, "successes": k, "episodes": E, "ci95": [lo, hi], "mean_return": float(ret.mean())}
+
+
+def evaluate_actor(actor: SAGActor, tasks, episodes: int, device: str, seed: int) -> dict:
+    """Held-out SR of the actor's deterministic policy on each task (its weights are used as they are)."""
+    net = _compact_twin(actor).to(device).eval()
+    per_task = {t: run_episodes(net, t, episodes, device, seed) for t in tasks}
+    return {"sr": sum(r["sr"] for r in per_task.values()) / len(per_task), "per_task": per_task}
+
+
+def _compact_twin(actor: SAGActor) -> torch.nn.Module:
+    """A copy of the actor's net that reads the compact layout (weights do not depend on the layout)."""
+    import copy
+
+    net = copy.deepcopy(actor.mlp)
+    net.backbone.ally_slots = -1
+    return net
+
+
+# --------------------------------------------------------------------------------------------------------------
+def build_actor(task: str, device: str = "cpu", mode: str = "adapter") -> SAGActor:
+    """A compact-layout SAG actor for `task` (no env needed: the layout comes from the embodiment)."""
+    from tensordict import TensorDict
+
+    from conquer_sim.embodiment import get_embodiment
+    from conquer_sim.tasks import get_task
+
+    spec = get_task(task)
+    emb = get_embodiment(spec.embodiment)
+    obs = TensorDict({"policy": torch.zeros(1, emb.obs_dim(spec.num_robots))}, batch_size=[1])
+    return SAGActor(obs, {"actor": ["policy"]}, "actor", emb.action_dim, embodiment=emb.name, mode=mode,
+                    distribution_cfg={"class_name": "GaussianDistribution", "std_type": "scalar"}).to(device)
+
+
+def load_policy(skill: str, task: str, backbone: str | None = None, device: str = "cpu") -> SAGActor:
+    """Backbone + skill as an actor for `task`; the backbone defaults to `backbone.safetensors` beside the skill."""
+    backbone = backbone or str(Path(skill).with_name("backbone.safetensors"))
+    _, meta = read_artifact(skill, SKILL_FORMAT)
+    actor = build_actor(task, "cpu", mode=meta.get("mode", "adapter"))
+    load_backbone(backbone, actor)
+    load_skill(skill, actor)
+    return actor.to(device).eval()
+
+
+def evaluate_skill(skill: str, task: str, episodes: int = 128, device: str = "cpu", seed: int = 10_000,
+                   backbone: str | None = None) -> dict:
+    actor = load_policy(skill, task, backbone, device)
+    return run_episodes(actor.merged_net().to(device), task, episodes, device, seed)
+
+
+def export_skill(skill: str, task: str, out_dir, backbone: str | None = None) -> dict:
+    """Write TorchScript `policy.pt` and ONNX `policy.onnx` of the merged policy for `task`'s team size; returns
+    paths and the max |difference| of each export against the torch policy on random observations."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    actor = load_policy(skill, task, backbone, "cpu")
+    net = actor.merged_net()
+    dim = actor.obs_dim
+    example = torch.randn(64, dim)
+    with torch.no_grad():
+        ref = actor.mlp(example)
+    scripted = torch.jit.script(net)
+    jit_path = out / "policy.pt"
+    scripted.save(str(jit_path))
+    onnx_path = out / "policy.onnx"
+    torch.onnx.export(net, (example[:1],), str(onnx_path), input_names=["obs"], output_names=["actions"],
+                      dynamic_shapes={"x": {0: torch.export.Dim("batch", min=1)}}, dynamo=True,
+                      external_data=False)
+    result = {"torchscript": str(jit_path), "onnx": str(onnx_path), "obs_dim": dim,
+              "jit_max_abs_diff": float((torch.jit.load(str(jit_path))(example) - ref).abs().max())}
+    try:
+        import onnxruntime as ort
+
+        sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+        result["onnx_max_abs_diff"] = float(abs(sess.run(None, {"obs": example.numpy()})[0] - ref.numpy()).max())
+    except ImportError:
+        result["onnx_max_abs_diff"] = None
+    return result
