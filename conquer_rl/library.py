@@ -44,7 +44,7 @@ VERSION = 1
 INDEX = "index.json"
 FILES = ("adapter.safetensors", "descriptor.safetensors", "texts.json", "metadata.json")
 
-MINILM_TAU = 0.13
+MINILM_TAU = 0.15
 """Duplicate gate for all-MiniLM-L6-v2 descriptors (L2 between centroids), calibrated in docs/library.md: above the
 largest centroid distance between two independent K=16 re-descriptions of one task, below the smallest centroid
 distance between two different canonical tasks (flat vs rough twins)."""
