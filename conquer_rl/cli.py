@@ -154,6 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--backbone", help="backbone file (default: beside the skill)")
     x.add_argument("--out", help="output directory (default: export/ beside the skill)")
     x.set_defaults(func=_cmd_export)
+
+    from .library_cli import register as register_library
+
+    register_library(sub)
     return p
 
 

@@ -140,6 +140,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print) -> dict:
                           "iterations": 0, "env_steps": 0, "train_s": 0.0, "collect_s": 0.0, "learn_s": 0.0,
                           "wall_s": 0.0}
     t_start = time.perf_counter()
+    wall_before = summary["wall_s"]
+    card = card_name(device)
+    if summary.get("cards", [{}])[-1].get("card") != card:  # a resumed run may continue on another card
+        summary.setdefault("cards", []).append({"from_iteration": runner.current_learning_iteration, "card": card})
     if rank == 0 and cfg.eval_initial and not summary["evaluations"]:
         ev = {"iteration": 0, "env_steps": 0}
         ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed))
@@ -161,16 +165,20 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print) -> dict:
         summary["train_s"] += dt
         summary["collect_s"] += timing["collect_s"]
         summary["learn_s"] += timing["learn_s"]
+        summary.setdefault("chunks", []).append({
+            "iterations": [start_it, start_it + n], "card": card, "env_steps_per_s": n * cfg.mappo.num_steps_per_env
+            * worlds / dt, "collect_s": timing["collect_s"], "learn_s": timing["learn_s"]})
         timing.update(collect_s=0.0, learn_s=0.0)
         if rank == 0:
             ev = {"iteration": summary["iterations"], "env_steps": summary["env_steps"]}
             ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed))
             summary["evaluations"].append(ev)
             log(f"[eval] iteration {ev['iteration']}: SR {_fmt_sr(ev)}")
-            _finish_summary(summary, time.perf_counter() - t_start)
+            _finish_summary(summary, wall_before + time.perf_counter() - t_start)
             _save_outputs(out, cfg, actor, critic, parent, summary)
+            _prune_checkpoints(out, keep=2)
     if rank == 0 and not summary["evaluations"]:  # resumed after the last iteration: nothing left to train
-        _finish_summary(summary, 0.0)
+        _finish_summary(summary, summary["wall_s"])
     return summary
 
 
@@ -188,6 +196,14 @@ def _prepare_out(out: Path, cfg_json: dict, resume: bool) -> None:
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     _write_json(cfg_path, cfg_json)
+
+
+def _prune_checkpoints(out: Path, keep: int) -> None:
+    """Keep the newest `keep` rsl-rl checkpoints (each holds the optimizer state, so runs stay resumable)."""
+    found = sorted((int(m.group(1)), p) for p in out.glob("model_*.pt")
+                   if (m := re.fullmatch(r"model_(\d+)\.pt", p.name)))
+    for _, p in found[:-keep]:
+        p.unlink()
 
 
 def _load_summary(out: Path) -> dict | None:
@@ -208,7 +224,8 @@ def _time_iterations(runner: ConquerRunner, timing: dict) -> None:
 
 
 def _finish_summary(summary: dict, wall_s: float) -> None:
-    summary["wall_s"] = summary.get("wall_s", 0.0) + wall_s if "final_sr" in summary else wall_s
+    """Derived fields: wall time (s, all calls, evaluations included), throughput, SR curve, final SR."""
+    summary["wall_s"] = wall_s
     t = summary["train_s"]
     summary["env_steps_per_s"] = summary["env_steps"] / t if t else 0.0
     busy = summary["collect_s"] + summary["learn_s"]
@@ -248,28 +265,37 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, c - h), min(1.0, c + h))
 
 
+_EVAL_ENVS: dict = {}
+"""Evaluation envs by (task, episodes, device), reused across evaluations (a scene build and CUDA graph capture
+per evaluation would dominate short runs); each run reseeds its env, so evaluations stay comparable."""
+
+
 @torch.inference_mode()
-def run_episodes(policy, task: str, episodes: int, device: str, seed: int) -> dict:
+def run_episodes(policy, task, episodes: int, device: str, seed: int) -> dict:
     """One episode in each of `episodes` parallel worlds with the deterministic `policy` ((B, D) -> (B, A) means,
-    compact layout); returns successes, SR, its 95% interval and the mean episode return."""
+    compact layout), starting from the states drawn with `seed`; returns successes, SR, its 95% interval and the
+    mean episode return."""
     from conquer_sim.env import PushEnv
 
-    env = PushEnv(task, num_envs=episodes, device=device, seed=seed)
+    key = (task if isinstance(task, str) else task.task_id, episodes, str(device))
+    if key not in _EVAL_ENVS:
+        _EVAL_ENVS[key] = PushEnv(task, num_envs=episodes, device=device, seed=seed)
+    env = _EVAL_ENVS[key]
+    env.generator.manual_seed(seed)
     E, n = env.num_envs, env.num_robots
     obs = env.reset()
     finished = torch.zeros(E, dtype=torch.bool, device=env.device)
     success = torch.zeros_like(finished)
     ret = torch.zeros(E, device=env.device)
-    for _ in range(env.max_episode_steps + 1):
+    for step in range(env.max_episode_steps + 1):
         actions = policy(obs["policy"].reshape(E * n, -1)).reshape(E, n, -1)
         obs, rew, _, _, info = env.step(actions)
         ret += torch.where(finished, 0.0, rew.mean(dim=1))
         done = info["episode_done"] & ~finished
         success |= info["episode_success"] & done
         finished |= done
-        if bool(finished.all()):
+        if step % 50 == 49 and bool(finished.all()):
             break
-    env.close()
     k = int(success.sum())
     lo, hi = wilson_interval(k, E)
     return {"sr": k / E, "successes": k, "episodes": E, "ci95": [lo, hi], "mean_return": float(ret.mean())}

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Resumable GPU training call for the device tool: trains (or resumes) a run kept under results/gpu/<NAME> in the
+# repository, writing the live run directory under $OUT so a call cut off at its time limit still returns its last
+# checkpoint and summary. Commit what comes back to results/gpu/<NAME>, then call again to continue.
+#   bash benchmarks/gpu_train.sh NAME TOTAL_ITERATIONS [extra `conquer train` args...]
+set -euo pipefail
+NAME=$1; ITERS=$2; shift 2
+python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || python3 -m pip install -q --no-deps -e .
+RUN="$OUT/$NAME"
+mkdir -p "$RUN"
+LIMIT=${LIMIT:-400}  # seconds of training before the call stops itself and archives what it has
+RESUME=""
+if [ -f "results/gpu/$NAME/config.json" ]; then
+  mkdir -p "$RUN" && cp -r "results/gpu/$NAME/." "$RUN/"
+  RESUME="--resume"
+fi
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+timeout "$LIMIT" python3 -m conquer_rl.cli train --device cuda --iterations "$ITERS" --out "$RUN" $RESUME "$@" 2>&1 \
+  | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model" >> "$RUN/train.log" || true
+grep -E "^\[eval\]|resuming|Error|error" "$RUN/train.log" | tail -20
+tail -c 600 "$RUN/train.log"
+# one archive: the device tool returns a limited number of files per call
+tar cf "$OUT/$NAME.tar" -C "$OUT" "$NAME" && rm -rf "$RUN"
