@@ -158,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .library_cli import register as register_library
 
     register_library(sub)
+    from .continual.report_cli import register as register_report
+
+    register_report(sub)
     return p
 
 

@@ -363,11 +363,14 @@ def export_skill(skill: str, task: str, out_dir, backbone: str | None = None) ->
     jit_path = out / "policy.pt"
     scripted.save(str(jit_path))
     onnx_path = out / "policy.onnx"
-    torch.onnx.export(net, (example[:1],), str(onnx_path), input_names=["obs"], output_names=["actions"],
-                      dynamic_shapes={"x": {0: torch.export.Dim("batch", min=1)}}, dynamo=True,
+    # export a fresh merged copy (exporting the scripted `net` named its input "x"); batch 2: size-1 dims specialise
+    torch.onnx.export(actor.merged_net(), (example[:2],), str(onnx_path), input_names=["obs"],
+                      output_names=["actions"], dynamic_shapes={"x": {0: torch.export.Dim("batch", min=1)}},
+                      dynamo=True,
                       external_data=False)
-    result = {"torchscript": str(jit_path), "onnx": str(onnx_path), "obs_dim": dim,
-              "jit_max_abs_diff": float((torch.jit.load(str(jit_path))(example) - ref).abs().max())}
+    with torch.no_grad():
+        jit_diff = float((torch.jit.load(str(jit_path))(example) - ref).abs().max())
+    result = {"torchscript": str(jit_path), "onnx": str(onnx_path), "obs_dim": dim, "jit_max_abs_diff": jit_diff}
     try:
         import onnxruntime as ort
 

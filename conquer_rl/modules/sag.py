@@ -51,7 +51,8 @@ class SAGBackbone(nn.Module):
         self.self_dim, self.ally_dim, self.goal_dim = embodiment.self_dim, embodiment.ally_dim, embodiment.goal_dim
         self.ally_slots = ally_slots
         """-1: compact layout (ally count read from the width); K >= 0: padded layout with K slots and a mask."""
-        self.num_heads, self.head_dim = NUM_HEADS, EMBED_DIM // NUM_HEADS
+        self.embed_dim, self.num_heads, self.head_dim = EMBED_DIM, NUM_HEADS, EMBED_DIM // NUM_HEADS
+        self.score_scale = 1.0 / math.sqrt(self.head_dim)
 
         def linear(name: str, i: int, o: int) -> LoRALinear:
             return LoRALinear(i, o, rank if name in lora_targets else 0, alpha, dropout)
@@ -96,7 +97,7 @@ class SAGBackbone(nn.Module):
         self_tok, allies, mask, goal = self.split(x)
         B, K = mask.shape
         s = self.proj_self(self.norm_self(self_tok))
-        a = self.proj_ally(self.norm_ally(allies.reshape(B * K, self.ally_dim))).reshape(B, K, EMBED_DIM)
+        a = self.proj_ally(self.norm_ally(allies.reshape(B * K, self.ally_dim))).reshape(B, K, self.embed_dim)
         g = self.proj_goal(self.norm_goal(goal)).unsqueeze(1)
         context = torch.cat([a, g], dim=1)
         present = torch.cat([mask, torch.ones(B, 1, dtype=torch.bool, device=x.device)], dim=1)
@@ -104,9 +105,9 @@ class SAGBackbone(nn.Module):
         q = self.attn_q(s).reshape(B, H, 1, dh)
         k = self.attn_k(context).reshape(B, K + 1, H, dh).transpose(1, 2)
         v = self.attn_v(context).reshape(B, K + 1, H, dh).transpose(1, 2)
-        scores = (q @ k.transpose(-1, -2)) / math.sqrt(dh)
+        scores = (q @ k.transpose(-1, -2)) * self.score_scale
         scores = scores.masked_fill(~present[:, None, None, :], float("-inf"))
-        u = self.attn_o((torch.softmax(scores, dim=-1) @ v).reshape(B, EMBED_DIM))
+        u = self.attn_o((torch.softmax(scores, dim=-1) @ v).reshape(B, self.embed_dim))
         return self.decoder(torch.cat([s, u], dim=-1))
 
     def update_normalization(self, x: torch.Tensor) -> None:

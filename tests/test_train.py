@@ -1,0 +1,120 @@
+"""`conquer train / eval / export` end to end on the point embodiment (CPU): learning, resume, refusal of changed
+configs, held-out evaluation, exports checked numerically, and the padded multi-task batch."""
+
+import json
+
+import pytest
+import torch
+
+from conquer_rl.cli import main as cli
+from conquer_rl.mappo import MappoConfig
+from conquer_rl.train import TrainConfig, evaluate_skill, export_skill, train, wilson_interval
+
+TASK = "1d-cube-flat-point-mini"
+SMALL = MappoConfig(num_steps_per_env=8, save_interval=1)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "base"
+    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=8, iterations=2, eval_episodes=4, mappo=SMALL)
+    return cfg, out, train(cfg, out)
+
+
+def test_run_directory_holds_everything(small_run):
+    cfg, out, summary = small_run
+    for name in ("config.json", "summary.json", "backbone.safetensors", "skill.safetensors"):
+        assert (out / name).is_file(), name
+    assert list(out.glob("events.out.tfevents.*")), "TensorBoard events"
+    assert list(out.glob("model_*.pt")), "rsl-rl checkpoints"
+    s = json.loads((out / "summary.json").read_text())
+    assert s["iterations"] == 2 and s["env_steps"] == 2 * 8 * 8
+    assert s["env_steps_per_s"] > 0 and 0 < s["collect_share"] < 1
+    assert s["final_sr"] == s["evaluations"][-1]["sr"] and len(s["backbone_hash"]) == 16
+    assert {"card", "wall_s", "sr_curve", "chunks"} <= set(s)
+
+
+def test_resume_continues_and_changed_config_is_refused(small_run):
+    cfg, out, _ = small_run
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(cfg, out)
+    with pytest.raises(ValueError, match="num_envs was 8, now 4"):
+        train(TrainConfig(**{**cfg.__dict__, "num_envs": 4}), out, resume=True)
+    more = TrainConfig(**{**cfg.__dict__, "iterations": 3})
+    s = train(more, out, resume=True)
+    assert s["iterations"] == 3 and s["env_steps"] == 3 * 8 * 8
+    assert [e["iteration"] for e in s["evaluations"]] == [2, 3]
+
+
+def test_eval_and_export(small_run, tmp_path, capsys):
+    _, out, _ = small_run
+    skill = str(out / "skill.safetensors")
+    r = evaluate_skill(skill, TASK, episodes=4)
+    assert r["episodes"] == 4 and 0.0 <= r["sr"] <= 1.0 and r["ci95"][0] <= r["sr"] <= r["ci95"][1]
+    assert cli(["eval", "--skill", skill, "--task", TASK, "--episodes", "4"]) == 0
+    assert "95% CI" in capsys.readouterr().out
+    x = export_skill(skill, "2d-cuboid-flat-point-mini", tmp_path / "export")  # one skill, any team size
+    assert x["jit_max_abs_diff"] < 1e-5
+    assert x["onnx_max_abs_diff"] is not None and x["onnx_max_abs_diff"] < 1e-4
+    assert (tmp_path / "export" / "policy.onnx").is_file() and (tmp_path / "export" / "policy.pt").is_file()
+
+
+def test_adapter_mode_needs_a_backbone_and_keeps_it_frozen(small_run, tmp_path):
+    _, out, _ = small_run
+    with pytest.raises(ValueError, match="--backbone"):
+        train(TrainConfig(tasks=(TASK,), mode="adapter", num_envs=4, iterations=1), tmp_path / "a")
+    cfg = TrainConfig(tasks=("2d-cuboid-flat-point-mini",), mode="adapter", num_envs=4, iterations=1,
+                      eval_episodes=2, backbone=str(out / "backbone.safetensors"),
+                      init_skill=str(out / "skill.safetensors"), mappo=SMALL)
+    s = train(cfg, tmp_path / "adapter")
+    assert s["backbone_hash"] == json.loads((out / "summary.json").read_text())["backbone_hash"]
+    base = (out / "backbone.safetensors").read_bytes()
+    assert (tmp_path / "adapter" / "backbone.safetensors").read_bytes() == base
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(64, 128)
+    assert lo < 0.5 < hi and abs((lo + hi) / 2 - 0.5) < 1e-9
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+
+
+def test_multitask_batch_pads_team_sizes():
+    import copy
+
+    from conquer_rl.modules.critic import TeamCritic
+    from conquer_rl.modules.sag import SAGActor
+    from conquer_sim.env import PushEnv
+    from conquer_sim.rsl import MultiTaskVecEnv
+
+    envs = [PushEnv(t, num_envs=2) for t in ("1d-cube-flat-point-mini", "3d-cuboid-flat-point-mini")]
+    view = MultiTaskVecEnv(envs)
+    obs = view.get_observations()
+    assert view.num_envs == 2 * 1 + 2 * 3 and obs["policy"].shape[0] == 8
+    groups = {"actor": ["policy"], "critic": ["critic"]}
+    actor = SAGActor(obs, groups, "actor", 3, embodiment="point", ally_slots=view.layout["ally_slots"],
+                     distribution_cfg={"class_name": "GaussianDistribution"}).eval()
+    critic = TeamCritic(obs, groups, "critic", 1, embodiment="point", robot_slots=view.layout["robot_slots"])
+    a = actor(obs)
+    assert a.shape == (8, 3) and critic(obs).shape == (8, 1)
+    # the padded 1-robot rows give the same actions as the compact layout of that task alone
+    net = copy.deepcopy(actor.mlp)
+    net.backbone.ally_slots = -1
+    fresh = envs[0].reset()
+    view.parts[0]._obs = fresh
+    padded = view.get_observations()["policy"][:2]
+    assert torch.allclose(net(fresh["policy"].reshape(2, -1)), actor.mlp(padded), atol=1e-5)
+    obs2, rew, dones, extras = view.step(a)
+    assert rew.shape == (8,) and dones.shape == (8,) and "Metrics/success_rate" in extras["log"]
+
+
+def test_point_policy_learns_on_cpu(tmp_path):
+    """A few minutes of MAPPO on 2 cores must beat the untrained policy's held-out return by a clear margin.
+    (CPU settings: 24-step rollouts and lr 1e-3 instead of the paper's 48 / 3e-4, to fit the test budget.)"""
+    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=128, iterations=40, eval_episodes=32, eval_initial=True,
+                      mappo=MappoConfig(num_steps_per_env=24, learning_rate=1e-3, save_interval=1000))
+    s = train(cfg, tmp_path / "learn")
+    before, after = s["evaluations"][0], s["evaluations"][-1]
+    r0 = before["per_task"][TASK]["mean_return"]
+    r1 = after["per_task"][TASK]["mean_return"]
+    print(f"held-out return {r0:.2f} -> {r1:.2f}; SR {before['sr']:.3f} -> {after['sr']:.3f}")
+    assert r1 > r0 + 1.5, (r0, r1)
