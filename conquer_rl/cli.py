@@ -100,6 +100,33 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _cmd_stream(args) -> int:
+    import torch
+
+    from .continual.stream import METHODS, STREAMS, Stream, StreamConfig, format_table, resolve_stream
+    from .mappo import MappoConfig
+
+    _quiet_warp()
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    cpu_demo = args.stream is None and device == "cpu"
+    stream = args.stream or ("point-mini" if cpu_demo else "canonical14")
+    tasks = resolve_stream(stream)
+    point = all(t.endswith("-point-mini") for t in tasks)
+    # CPU point defaults: short rollouts, a higher learning rate and small budgets, so the demo fits ~10 min
+    mappo = MappoConfig(num_steps_per_env=24, learning_rate=1e-3) if point else MappoConfig()
+    if args.rollout:
+        mappo = mappo.replace(num_steps_per_env=args.rollout)
+    cfg = StreamConfig(stream=stream, tasks=tasks, method=args.method, seed=args.seed, device=device,
+                       budget=args.budget or (30 if point else 500), num_envs=args.num_envs or (64 if point else None),
+                       base_iterations=args.base_iterations or (60 if point else 500),
+                       eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo)
+    out = args.out or f"runs/stream-{stream.replace('/', '_')}-{args.method}-s{args.seed}"
+    summary = Stream(cfg, out).run()
+    print(format_table(summary))
+    print(f"\nsummary: {out}/summary.json   library: {out}/library   report: conquer report {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="conquer", description="Conquer on Newton: multi-Go2 push-to-goal skills.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -154,6 +181,23 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--backbone", help="backbone file (default: beside the skill)")
     x.add_argument("--out", help="output directory (default: export/ beside the skill)")
     x.set_defaults(func=_cmd_export)
+
+    st = sub.add_parser("stream", help="run the continual retrieve-adapt-update stream (Algorithms 1-2) and print "
+                                       "its metrics; with no arguments on a CPU: a ~10 min point-robot demo")
+    st.add_argument("--stream", help="canonical14, point-mini, a comma-separated list of task ids, or a file "
+                                     "(default: point-mini on CPU, canonical14 on GPU)")
+    st.add_argument("--method", default="conquer",
+                    choices=["conquer", "finetune", "ewc", "scratch", "multihead", "random", "multitask"])
+    st.add_argument("--budget", type=int, help="MAPPO iterations per task (default 500; 30 for point-mini)")
+    st.add_argument("--base-iterations", type=int, help="iterations of the base-training step for theta")
+    st.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
+    st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
+    st.add_argument("--rollout", type=int, help="steps per env per iteration")
+    st.add_argument("--seed", type=int, default=0)
+    st.add_argument("--device", help="'cpu' or 'cuda' (default: cuda when available)")
+    st.add_argument("--out", help="output directory (default runs/stream-<stream>-<method>-s<seed>); re-running "
+                                  "the same command resumes it")
+    st.set_defaults(func=_cmd_stream)
 
     from .library_cli import register as register_library
 

@@ -194,3 +194,8 @@ def load_skill(path, actor: SAGActor, critic=None) -> dict:
     tensors, meta = read_artifact(path, SKILL_FORMAT)
     apply_skill(tensors, meta, actor, critic, source=path)
     return {k: (json.loads(v) if k in ("info", "lora_targets") else v) for k, v in meta.items()}
+
+
+def write_skill_file(path, tensors: dict, meta: dict) -> None:
+    """Write a skill file from tensors and metadata as `read_artifact` returned them (e.g. from a library entry)."""
+    _write(path, tensors, {k: v for k, v in meta.items() if k != "content_sha256"})

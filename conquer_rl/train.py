@@ -95,8 +95,9 @@ def make_vec_env(tasks, num_envs: int | None, device: str, seed: int):
 
 
 # --------------------------------------------------------------------------------------------------------------
-def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print) -> dict:
-    """Run MAPPO for `cfg`, writing the run directory; returns the summary."""
+def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularizer=None) -> dict:
+    """Run MAPPO for `cfg`, writing the run directory; returns the summary. `regularizer` (e.g. the EWC penalty)
+    gets `install(runner)` before training."""
     if cfg.mode not in TRAIN_MODES:
         raise ValueError(f"--mode {cfg.mode!r}: use one of {TRAIN_MODES}")
     if cfg.mode != "base" and not cfg.backbone:
@@ -124,6 +125,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print) -> dict:
     if cfg.init_skill:
         load_skill(cfg.init_skill, actor, critic)
     parent = backbone_hash(actor)
+    if regularizer is not None:
+        regularizer.install(runner)
     timing = {"collect_s": 0.0, "learn_s": 0.0}
     _time_iterations(runner, timing)
 
@@ -271,11 +274,13 @@ per evaluation would dominate short runs); each run reseeds its env, so evaluati
 
 
 @torch.inference_mode()
-def run_episodes(policy, task, episodes: int, device: str, seed: int) -> dict:
+def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: bool = False) -> dict:
     """One episode in each of `episodes` parallel worlds with the deterministic `policy` ((B, D) -> (B, A) means,
     compact layout), starting from the states drawn with `seed`; returns successes, SR, its 95% interval and the
-    mean episode return."""
+    mean episode return, plus per-episode motion facts (object displacement m, yaw change rad, final distance to the
+    target m, largest tilt rad, duration s, success) when `facts`."""
     from conquer_sim.env import PushEnv
+    from conquer_sim.mdp.math import yaw_of
 
     key = (task if isinstance(task, str) else task.task_id, episodes, str(device))
     if key not in _EVAL_ENVS:
@@ -287,10 +292,23 @@ def run_episodes(policy, task, episodes: int, device: str, seed: int) -> dict:
     finished = torch.zeros(E, dtype=torch.bool, device=env.device)
     success = torch.zeros_like(finished)
     ret = torch.zeros(E, device=env.device)
+    obj = env.body_q[env.object_ids]
+    start_xy, start_yaw = obj[:, :2].clone(), yaw_of(obj[:, 3:7])
+    last_xy, last_yaw, last_dist = start_xy.clone(), start_yaw.clone(), torch.zeros(E, device=env.device)
+    tilt = torch.zeros(E, device=env.device)
+    steps = torch.zeros(E, device=env.device)
     for step in range(env.max_episode_steps + 1):
+        obj = env.body_q[env.object_ids]
+        live = ~finished
+        last_xy = torch.where(live[:, None], obj[:, :2], last_xy)
+        last_yaw = torch.where(live, yaw_of(obj[:, 3:7]), last_yaw)
+        last_dist = torch.where(live, (obj[:, :2] - env.target_pos[:, :2]).norm(dim=-1), last_dist)
+        up_z = 1 - 2 * (obj[:, 3] ** 2 + obj[:, 4] ** 2)  # z of the object's up axis (xyzw quaternion)
+        tilt = torch.where(live, torch.maximum(tilt, torch.arccos(up_z.clamp(-1, 1))), tilt)
         actions = policy(obs["policy"].reshape(E * n, -1)).reshape(E, n, -1)
         obs, rew, _, _, info = env.step(actions)
         ret += torch.where(finished, 0.0, rew.mean(dim=1))
+        steps += live.float()
         done = info["episode_done"] & ~finished
         success |= info["episode_success"] & done
         finished |= done
@@ -298,7 +316,15 @@ def run_episodes(policy, task, episodes: int, device: str, seed: int) -> dict:
             break
     k = int(success.sum())
     lo, hi = wilson_interval(k, E)
-    return {"sr": k / E, "successes": k, "episodes": E, "ci95": [lo, hi], "mean_return": float(ret.mean())}
+    out = {"sr": k / E, "successes": k, "episodes": E, "ci95": [lo, hi], "mean_return": float(ret.mean())}
+    if facts:
+        dyaw = torch.atan2(torch.sin(last_yaw - start_yaw), torch.cos(last_yaw - start_yaw))
+        out["facts"] = [{"displacement": float(d), "heading_change": float(h), "final_distance": float(f),
+                         "success": bool(sc), "tilt": float(t), "duration_s": float(st) * env.dt,
+                         "episode_return": float(r)}
+                        for d, h, f, sc, t, st, r in zip((last_xy - start_xy).norm(dim=-1), dyaw, last_dist, success,
+                                                         tilt, steps, ret)]
+    return out
 
 
 def evaluate_actor(actor: SAGActor, tasks, episodes: int, device: str, seed: int) -> dict:

@@ -1,0 +1,104 @@
+"""Online EWC for the `ewc` baseline (Schwarz et al. 2018's online form of Kirkpatrick et al. 2017).
+
+After each task the diagonal empirical Fisher F_t of the policy's log-likelihood is estimated from on-policy
+rollouts and folded in as F = decay * F + F_t, with the anchor theta* = the task-end parameters. While training the
+next task, lambda * F * (theta - theta*) is added to the gradient before every optimizer step (the gradient of
+lambda / 2 * sum F (theta - theta*)^2), so PPO itself is unchanged. The Fisher is the squared gradient of the mean
+log-likelihood of sampled actions per minibatch of 256 observations, averaged over minibatches (a cheap empirical
+estimate; documented deviation from per-sample squares).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+
+class EWCPenalty:
+    def __init__(self, anchor: dict, fisher: dict, lam: float):
+        self.anchor, self.fisher, self.lam = anchor, fisher, lam
+
+    @staticmethod
+    def load(path, lam: float) -> "EWCPenalty":
+        t = load_file(str(path))
+        anchor = {k[7:]: v for k, v in t.items() if k.startswith("anchor.")}
+        fisher = {k[7:]: v for k, v in t.items() if k.startswith("fisher.")}
+        return EWCPenalty(anchor, fisher, lam)
+
+    def install(self, runner) -> None:
+        """Add the penalty gradient to the actor's parameters before each of the runner's optimizer steps."""
+        actor = runner.alg.get_policy()
+        params = {n: p for n, p in actor.named_parameters() if n in self.fisher}
+        dev = next(actor.parameters()).device
+        anchor = {n: v.to(dev) for n, v in self.anchor.items()}
+        fisher = {n: v.to(dev) for n, v in self.fisher.items()}
+        opt = runner.alg.optimizer
+        step = opt.step
+
+        def penalised_step(*a, **k):
+            with torch.no_grad():
+                for n, p in params.items():
+                    if p.grad is not None:
+                        p.grad.add_(self.lam * fisher[n] * (p - anchor[n]))
+            return step(*a, **k)
+
+        opt.step = penalised_step
+
+
+@torch.no_grad()
+def _rollout_observations(actor, task: str, device: str, seed: int, steps: int, worlds: int) -> torch.Tensor:
+    from conquer_sim.env import PushEnv
+
+    env = PushEnv(task, num_envs=worlds, device=device, seed=seed)
+    net = actor.mlp
+    obs = env.reset()
+    E, n = env.num_envs, env.num_robots
+    out = []
+    for _ in range(steps):
+        x = obs["policy"].reshape(E * n, -1)
+        out.append(x.clone())
+        mean = net(x)
+        a = mean + actor.distribution.std_param * torch.randn_like(mean)
+        obs, *_ = env.step(a.reshape(E, n, -1))
+    env.close()
+    return torch.cat(out)
+
+
+def consolidate_fisher(path, skill: str, task: str, backbone: str, decay: float, device: str, seed: int = 0,
+                       steps: int = 48, worlds: int = 64, batch: int = 256) -> None:
+    """Estimate F_t on `task` with the skill's policy and fold it into the EWC file at `path`."""
+    from ..train import load_policy
+
+    actor = load_policy(skill, task, backbone, device)
+    actor.eval()
+    obs = _rollout_observations(actor, task, device, seed, steps, worlds)
+    params = {n: p for n, p in actor.named_parameters() if p.requires_grad}
+    fisher = {n: torch.zeros_like(p) for n, p in params.items()}
+    g = torch.Generator(device=obs.device).manual_seed(seed)
+    chunks = torch.randperm(obs.shape[0], generator=g, device=obs.device).split(batch)
+    for idx in chunks:
+        x = obs[idx]
+        mean = actor.mlp(x)
+        std = actor.distribution.std_param
+        a = (mean + std * torch.randn(mean.shape, generator=g, device=mean.device)).detach()
+        logp = torch.distributions.Normal(mean, std).log_prob(a).sum(-1).mean()
+        actor.zero_grad()
+        logp.backward()
+        for n, p in params.items():
+            if p.grad is not None:
+                fisher[n] += p.grad.detach() ** 2 / len(chunks)
+    path = Path(path)
+    tensors = {}
+    if path.exists():
+        old = load_file(str(path))
+        for n in fisher:
+            if f"fisher.{n}" in old:
+                fisher[n] += decay * old[f"fisher.{n}"].to(fisher[n].device)
+    for n, p in params.items():
+        tensors[f"anchor.{n}"] = p.detach().cpu().contiguous()
+        tensors[f"fisher.{n}"] = fisher[n].cpu().contiguous()
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp))
+    tmp.replace(path)

@@ -1,0 +1,394 @@
+"""`conquer stream`: the paper's Algorithm 1 (retrieve -> adapt -> update over a task stream) and Algorithm 2
+(routing evaluation after every stage), with the baselines in the same harness and budget.
+
+Stages: `base` (train theta on `base_tasks`, then the backbone's zero-shot SR b_j on every task), then one stage
+per task i: initialise the adapter (method rule), train it with MAPPO for `budget` iterations, describe K rollouts,
+update-or-insert in the library, and evaluate every task j to fill row i of R (and of the task-aware matrix).
+Each finished stage is committed to `state.json` atomically; a killed run re-runs the unfinished stage from
+scratch (its directory is removed and the library restored from the stage's backup), so a resumed run ends with
+the same library and R as an uninterrupted one with the same seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import random
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..mappo import MappoConfig
+from ..train import BASE_MIX, TrainConfig, _write_json, card_name, load_policy, run_episodes, train
+from . import metrics
+
+STREAMS = {
+    "canonical14": ("1d-cube-flat", "1d-cube-rough", "1d-cuboid-flat", "1d-cuboid-rough", "1d-tri-flat",
+                    "1d-tri-rough", "2d-cuboid-flat", "2d-cuboid-rough", "2d-tri-flat", "2d-tri-rough",
+                    "3d-cuboid-flat", "3d-cuboid-rough", "3d-tri-flat", "3d-tri-rough"),
+    "point-mini": ("1d-cube-flat-point-mini", "2d-cuboid-flat-point-mini", "1d-tri-flat-point-mini",
+                   "3d-cuboid-flat-point-mini"),
+}
+"""Named streams (a stream is data: a list of task ids, or a file with one id per line)."""
+
+METHODS = {
+    # method: (training mode, adapter initialisation, evaluation routing)
+    "conquer": ("adapter", "retrieved", "semantic"),
+    "scratch": ("adapter", "fresh", "task"),
+    "multihead": ("head", "fresh", "task"),
+    "random": ("adapter", "retrieved", "random"),
+    "finetune": ("full", "previous", "shared"),
+    "ewc": ("full", "previous", "shared"),
+    "multitask": ("full", "previous", "shared"),
+}
+"""How each method trains and routes. 'task' routing uses the task's own skill (the backbone's zero-shot policy for
+tasks not trained yet); 'shared' evaluates the one sequentially trained policy on every task."""
+
+
+def resolve_stream(stream: str) -> tuple[str, ...]:
+    if stream in STREAMS:
+        return STREAMS[stream]
+    p = Path(stream)
+    if p.is_file():
+        ids = tuple(line.split("#")[0].strip() for line in p.read_text().splitlines())
+        return tuple(i for i in ids if i)
+    if "," in stream:
+        return tuple(t.strip() for t in stream.split(",") if t.strip())
+    raise ValueError(f"--stream {stream!r}: use one of {sorted(STREAMS)}, a comma-separated list of task ids, or a "
+                     "file with one task id per line")
+
+
+@dataclass
+class StreamConfig:
+    stream: str
+    tasks: tuple[str, ...]
+    method: str = "conquer"
+    budget: int = 500
+    """MAPPO iterations per task (the paper: 500)."""
+    seed: int = 0
+    device: str = "cpu"
+    num_envs: int | None = None
+    base_tasks: tuple[str, ...] = ()
+    """Tasks of the base-training mix for theta (default: the stream's tasks with distinct robot counts)."""
+    base_iterations: int = 500
+    eval_episodes: int = 128
+    eval_seed: int = 10_000
+    descriptions: int = 16
+    """K descriptions per skill."""
+    tau: float | None = None
+    """Duplicate gate (default: the library's calibrated value for its embedder)."""
+    embedder: str = "minilm"
+    ewc_lambda: float = 5000.0
+    ewc_decay: float = 0.9
+    multitask_round: int = 0
+    """Iterations per task per round for `multitask` (0: budget // 5)."""
+    mappo: MappoConfig = field(default_factory=MappoConfig)
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["tasks"], d["base_tasks"] = list(self.tasks), list(self.base_tasks)
+        return d
+
+
+def default_base_tasks(tasks) -> tuple[str, ...]:
+    """One task per robot count in the stream (first occurrence), so theta sees 1, 2 and 3 robots."""
+    from conquer_sim.tasks import get_task
+
+    seen, out = set(), []
+    for t in tasks:
+        n = get_task(t).num_robots
+        if n not in seen:
+            seen.add(n)
+            out.append(t)
+    return tuple(out)
+
+
+class Stream:
+    """One resumable stream run in `out`."""
+
+    def __init__(self, cfg: StreamConfig, out, log=print):
+        if cfg.method not in METHODS:
+            raise ValueError(f"--method {cfg.method!r}: use one of {sorted(METHODS)}")
+        self.cfg, self.out, self.log = cfg, Path(out), log
+        self.mode, self.init_rule, self.routing = METHODS[cfg.method]
+        if not cfg.base_tasks:
+            cfg.base_tasks = default_base_tasks(cfg.tasks) if all(t.endswith("-point-mini") for t in cfg.tasks) \
+                else BASE_MIX
+        self.state_path = self.out / "state.json"
+        self.state = self._open_state()
+        self._embedder = None
+        self._library = None
+
+    # ---- state -------------------------------------------------------------------------------------------------
+    def _open_state(self) -> dict:
+        cfg_json = self.cfg.to_json()
+        if self.state_path.is_file():
+            state = json.loads(self.state_path.read_text())
+            changed = {k: (state["config"].get(k), v) for k, v in cfg_json.items()
+                       if state["config"].get(k) != v and k != "device"}
+            if changed:
+                raise ValueError(f"{self.out} holds a stream run with another config; refusing to resume: "
+                                 + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in changed.items())
+                                 + " (use another --out or the same arguments)")
+            return state
+        self.out.mkdir(parents=True, exist_ok=True)
+        state = {"config": cfg_json, "done": [], "b": None, "R": [], "R_task": [], "skills": {}, "routes": [],
+                 "library_actions": [], "card": card_name(self.cfg.device), "wall_s": 0.0}
+        _write_json(self.state_path, state)
+        return state
+
+    def _commit(self, stage: str) -> None:
+        self.state["done"].append(stage)
+        _write_json(self.state_path, self.state)
+        backup = self.out / f"library.before-{stage}"
+        if backup.exists():
+            shutil.rmtree(backup)
+
+    def _begin(self, stage: str) -> Path:
+        """Fresh directory for `stage` (a partial one from a killed run is removed; the library is restored)."""
+        d = self.out / "stages" / stage
+        if d.exists():
+            shutil.rmtree(d)
+        backup = self.out / f"library.before-{stage}"
+        lib = self.out / "library"
+        if backup.exists():  # killed mid-stage: undo its library writes
+            if lib.exists():
+                shutil.rmtree(lib)
+            shutil.copytree(backup, lib)
+            self._library = None
+        elif lib.exists():
+            shutil.copytree(lib, backup)
+        return d
+
+    # ---- semantics -----------------------------------------------------------------------------------------------
+    @property
+    def embedder(self):
+        if self._embedder is None:
+            from ..semantics.embedder import get_embedder
+
+            self._embedder = get_embedder(self.cfg.embedder)
+        return self._embedder
+
+    @property
+    def library(self):
+        if self._library is None:
+            from ..library import SkillLibrary
+
+            self._library = SkillLibrary(self.out / "library", self.embedder.name, dim=self.embedder.dim,
+                                         tau=self.cfg.tau)
+        return self._library
+
+    def query(self, task: str) -> np.ndarray:
+        """q^init: the pre-execution instruction of the task (describer) embedded."""
+        from conquer_sim.tasks import get_task
+
+        from ..semantics.describer import FactsDescriber, TaskFacts, default_describer
+
+        spec = get_task(task)
+        describer = default_describer()
+        text = describer.instruction(TaskFacts.from_spec(spec), instruction=spec.instruction)
+        if not text:
+            text = FactsDescriber().instruction(TaskFacts.from_spec(spec), instruction=spec.instruction)
+        return self.embedder.embed([text])[0]
+
+    # ---- the run -------------------------------------------------------------------------------------------------
+    def run(self) -> dict:
+        t0 = time.perf_counter()
+        joint = self.cfg.method == "multitask"
+        stages = ["base"] + (["joint"] if joint else [f"{i:02d}-{t}" for i, t in enumerate(self.cfg.tasks)])
+        for k, stage in enumerate(stages):
+            if stage in self.state["done"]:
+                continue
+            elapsed = time.perf_counter() - t0
+            done_now = max(1, k - len(self.state["done"]) + 1)
+            self.log(f"[stream] stage {k}/{len(stages) - 1} {stage} ({self.cfg.method}); "
+                     f"{elapsed:.0f} s this call")
+            if stage == "base":
+                self._base_stage()
+            elif stage == "joint":
+                self._joint_stage()
+            else:
+                self._task_stage(k - 1)
+            self._commit(stage)
+            remaining = len(stages) - k - 1
+            self.log(f"[stream] finished {stage}; ETA {remaining * (time.perf_counter() - t0) / done_now:.0f} s")
+        self.state["wall_s"] += time.perf_counter() - t0
+        _write_json(self.state_path, self.state)
+        return self.write_summary()
+
+    def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None) -> TrainConfig:
+        return TrainConfig(tasks=tuple(tasks), mode=mode, num_envs=self.cfg.num_envs, iterations=iterations,
+                           seed=self.cfg.seed, device=self.cfg.device, backbone=backbone, init_skill=init,
+                           eval_episodes=self.cfg.eval_episodes, eval_seed=self.cfg.eval_seed, mappo=self.cfg.mappo)
+
+    def _base_stage(self) -> None:
+        d = self._begin("base")
+        train(self._train_cfg(self.cfg.base_tasks, "base", self.cfg.base_iterations), d, log=self.log)
+        self.state["backbone"] = str(d / "backbone.safetensors")
+        self.state["base_skill"] = str(d / "skill.safetensors")
+        self.state["b"] = [self._sr(self.state["base_skill"], t) for t in self.cfg.tasks]
+
+    def _sr(self, skill: str, task: str, facts: bool = False):
+        actor = load_policy(skill, task, self.state["backbone"], self.cfg.device)
+        r = run_episodes(actor.merged_net().to(self.cfg.device), task, self.cfg.eval_episodes, self.cfg.device,
+                         self.cfg.eval_seed, facts=facts)
+        return r if facts else r["sr"]
+
+    def _task_stage(self, i: int) -> None:
+        task = self.cfg.tasks[i]
+        d = self._begin(f"{i:02d}-{task}")
+        init, route = self._init_skill(i, d)
+        cfg = self._train_cfg([task], self.mode, self.cfg.budget, self.state["backbone"], init)
+        ewc = self._ewc_penalty() if self.cfg.method == "ewc" else None
+        train(cfg, d / "train", log=self.log, regularizer=ewc)
+        skill = str(d / "train" / "skill.safetensors")
+        if self.cfg.method == "ewc":
+            self._ewc_consolidate(skill, task, d)
+        self.state["skills"][task] = skill
+        own = self._sr(skill, task, facts=True)
+        self._library_update(i, task, skill, own, d, route)
+        self._evaluate_row(i, own["sr"])
+
+    def _init_skill(self, i: int, d: Path):
+        """(skill file to initialise from or None, retrieval record)."""
+        if self.init_rule == "fresh" or (self.init_rule == "retrieved" and len(self.library) == 0):
+            return None, {"task": self.cfg.tasks[i], "source": None}
+        if self.init_rule == "previous":
+            prev = self.state["skills"].get(self.cfg.tasks[i - 1]) if i > 0 else None
+            return prev, {"task": self.cfg.tasks[i], "source": "previous"}
+        entry, dist = self.library.retrieve(self.query(self.cfg.tasks[i]))
+        path = d / "init_skill.safetensors"
+        self._write_entry_skill(entry, path)
+        return str(path), {"task": self.cfg.tasks[i], "source": entry.id, "source_task": entry.task_id,
+                           "distance": float(dist)}
+
+    def _write_entry_skill(self, entry, path: Path) -> None:
+        from ..skills import write_skill_file
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_skill_file(path, self.library.load_tensors(entry.id), entry.metadata["skill_meta"])
+
+    def _library_update(self, i, task, skill, own, d, route) -> None:
+        from conquer_sim.tasks import get_task
+
+        from ..semantics.describer import RolloutFacts, describe_skill
+        from ..skills import SKILL_FORMAT, read_artifact
+
+        spec = get_task(task)
+        rollouts = [RolloutFacts.from_spec(spec, **f) for f in own["facts"]]
+        desc = describe_skill(rollouts, K=self.cfg.descriptions)
+        tensors, meta = read_artifact(skill, SKILL_FORMAT)
+        metadata = {"task": spec.to_dict(), "task_id": task, "team_size": spec.num_robots, "stage": i,
+                    "method": self.cfg.method, "backbone_hash": meta["backbone_hash"], "skill_meta": meta,
+                    "training": {"budget": self.cfg.budget, "sr_own": own["sr"], "seed": self.cfg.seed},
+                    "parent_skill": route.get("source"), "descriptions": desc.to_dict()}
+        if self.routing in ("task", "shared"):  # no semantic gate: every task keeps its own entry
+            result = self.library.update_or_insert(tensors, metadata, self.embedder.embed(desc.texts), desc.texts,
+                                                   tau=1e-12)
+        else:
+            result = self.library.update_or_insert_texts(self.embedder, tensors, metadata, desc.texts,
+                                                         tau=self.cfg.tau)
+        self.state["routes"].append(route)
+        self.state["library_actions"].append({"task": task, "action": result.action, "entry": result.entry_id,
+                                              "distance": result.distance, "nearest": result.nearest_id})
+        self.state.setdefault("entry_of_task", {})[task] = result.entry_id
+
+    def _evaluate_row(self, i: int, own_sr: float) -> None:
+        """Row i of R (the method's routing) and of the task-aware matrix (each trained task's own skill)."""
+        rng = random.Random(self.cfg.seed * 1000 + i)
+        row, row_task = [], []
+        for j, t in enumerate(self.cfg.tasks):
+            own = self.state["skills"].get(t)
+            if self.routing == "shared":
+                sr = own_sr if j == i else self._sr(self.state["skills"][self.cfg.tasks[i]], t)
+                row.append(sr)
+                row_task.append(sr)
+                continue
+            task_sr = (own_sr if j == i else self._sr(own, t)) if own else self.state["b"][j]
+            row_task.append(task_sr)
+            if self.routing == "task":
+                row.append(task_sr)
+                continue
+            entries = self.library.entries()
+            entry = rng.choice(entries) if self.routing == "random" else self.library.retrieve(self.query(t))[0]
+            path = self.out / "stages" / "routing" / f"{entry.id}-r{entry.revision}.safetensors"
+            if not path.exists():
+                self._write_entry_skill(entry, path)
+            same = own is not None and entry.id == self.state["entry_of_task"].get(t)
+            row.append(task_sr if same and entry.metadata.get("task_id") == t else self._sr(str(path), t))
+        self.state["R"].append(row)
+        self.state["R_task"].append(row_task)
+
+    # ---- baselines needing their own training loop ---------------------------------------------------------------
+    def _ewc_penalty(self):
+        from .baselines import EWCPenalty
+
+        path = self.out / "ewc.safetensors"
+        return EWCPenalty.load(path, self.cfg.ewc_lambda) if path.exists() else None
+
+    def _ewc_consolidate(self, skill: str, task: str, d: Path) -> None:
+        from .baselines import consolidate_fisher
+
+        consolidate_fisher(self.out / "ewc.safetensors", skill, task, self.state["backbone"], self.cfg.ewc_decay,
+                           self.cfg.device, seed=self.cfg.seed)
+
+    def _joint_stage(self) -> None:
+        """`multitask`: task-rotating joint training. Rounds of `multitask_round` iterations pass one shared policy
+        through all tasks until each task has had `budget` iterations; R is the single row of the final policy."""
+        d = self._begin("joint")
+        per_round = self.cfg.multitask_round or max(1, self.cfg.budget // 5)
+        skill, spent, r = None, 0, 0
+        while spent < self.cfg.budget:
+            n = min(per_round, self.cfg.budget - spent)
+            for t in self.cfg.tasks:
+                run = d / f"round{r:02d}-{t}"
+                train(self._train_cfg([t], "full", n, self.state["backbone"], skill), run, log=self.log)
+                skill = str(run / "skill.safetensors")
+            spent, r = spent + n, r + 1
+        self.state["skills"]["joint"] = skill
+        row = [self._sr(skill, t) for t in self.cfg.tasks]
+        self.state["R"], self.state["R_task"] = [row], [row]
+
+    # ---- outputs -------------------------------------------------------------------------------------------------
+    def write_summary(self) -> dict:
+        st, cfg = self.state, self.cfg
+        R = np.array(st["R"], dtype=float)
+        b = np.array(st["b"] or [0.0] * len(cfg.tasks), dtype=float)
+        summary = {"stream": cfg.stream, "method": cfg.method, "seed": cfg.seed, "budget": cfg.budget,
+                   "card": st["card"], "task_ids": list(cfg.tasks), "R": st["R"], "R_task_aware": st["R_task"],
+                   "b": st["b"], "stages_done": len(st["R"]), "base_tasks": list(cfg.base_tasks),
+                   "base_iterations": cfg.base_iterations, "library": "library", "routes": st["routes"],
+                   "library_actions": st["library_actions"], "wall_s": st["wall_s"],
+                   "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed}
+        if cfg.method == "multitask" and st["R"]:
+            m = metrics.compute_metrics(R, b, protocol="final")
+            summary.update(protocol="final", final_sr=m["final_sr"], fwt=m["fwt"], bwt=m["bwt"], growth=m["growth"])
+        elif len(st["R"]) == len(cfg.tasks) and len(cfg.tasks) >= 2:
+            m = metrics.compute_metrics(R, b)
+            summary.update(final_sr=m["final_sr"], fwt=m["fwt"], bwt=m["bwt"], growth=m["growth"])
+            Rt = np.array(st["R_task"], dtype=float)
+            summary["bwt_task_aware"] = metrics.bwt(Rt)
+            summary["final_sr_task_aware"] = metrics.final_sr(Rt)
+        _write_json(self.out / "summary.json", summary)
+        return summary
+
+
+def format_table(summary: dict) -> str:
+    """The metrics table printed at the end of a stream."""
+    lines = [f"stream {summary['stream']} | method {summary['method']} | seed {summary['seed']} | budget "
+             f"{summary['budget']} it/task | {summary['card']}", ""]
+    tasks = summary["task_ids"]
+    w = max(len(t) for t in tasks)
+    lines.append(f"{'stage / task':{w}s} " + " ".join(f"{j:>5d}" for j in range(len(tasks))))
+    if summary.get("b"):
+        lines.append(f"{'b (zero-shot)':{w}s} " + " ".join(f"{100 * v:5.1f}" for v in summary["b"]))
+    for i, row in enumerate(summary["R"]):
+        lines.append(f"{tasks[i]:{w}s} " + " ".join(f"{100 * v:5.1f}" for v in row))
+    if "final_sr" in summary:
+        lines += ["", f"Final SR {100 * summary['final_sr']:.1f}%   FWT {100 * summary['fwt']:+.1f}%   "
+                      f"BWT {100 * summary['bwt']:+.1f}%   (task-aware BWT {100 * summary['bwt_task_aware']:+.1f}%)"]
+    return "\n".join(lines)
