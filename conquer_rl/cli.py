@@ -202,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .library_cli import register as register_library
 
     register_library(sub)
+    from .render_cli import register as register_render
+
+    register_render(sub)
     from .continual.report_cli import register as register_report
 
     register_report(sub)

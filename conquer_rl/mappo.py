@@ -73,7 +73,13 @@ def train_cfg(embodiment: str, layout: dict, mode: str, cfg: MappoConfig = Mappo
 
 
 class ConquerRunner(OnPolicyRunner):
-    """`OnPolicyRunner` whose checkpoints load with `weights_only=True` and whose layout errors say what differs."""
+    """`OnPolicyRunner` whose checkpoints load with `weights_only=True` and whose layout errors say what differs.
+    rsl-rl's per-run git diff of its own install is skipped (`git status` over a site-packages checkout can take
+    seconds per run); the run's config.json records what ran."""
+
+    def __init__(self, env, train_cfg: dict, log_dir: str | None = None, device: str = "cpu"):
+        super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+        self.logger.git_status_repos = []
 
     @property
     def actor(self) -> SAGActor:

@@ -48,6 +48,7 @@ class TrainConfig:
     eval_every: int = 0
     """Iterations between held-out evaluations (0: only at the end)."""
     eval_episodes: int = 128
+    """Held-out episodes per evaluation (0: no evaluation, e.g. when a stream evaluates the skill itself)."""
     eval_seed: int = 10_000
     eval_initial: bool = False
     """Also evaluate the policy before the first iteration (the untrained / transferred starting point)."""
@@ -173,14 +174,15 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
             * worlds / dt, "collect_s": timing["collect_s"], "learn_s": timing["learn_s"]})
         timing.update(collect_s=0.0, learn_s=0.0)
         if rank == 0:
-            ev = {"iteration": summary["iterations"], "env_steps": summary["env_steps"]}
-            ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed))
-            summary["evaluations"].append(ev)
-            log(f"[eval] iteration {ev['iteration']}: SR {_fmt_sr(ev)}")
+            if cfg.eval_episodes > 0:
+                ev = {"iteration": summary["iterations"], "env_steps": summary["env_steps"]}
+                ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed))
+                summary["evaluations"].append(ev)
+                log(f"[eval] iteration {ev['iteration']}: SR {_fmt_sr(ev)}")
             _finish_summary(summary, wall_before + time.perf_counter() - t_start)
             _save_outputs(out, cfg, actor, critic, parent, summary)
             _prune_checkpoints(out, keep=2)
-    if rank == 0 and not summary["evaluations"]:  # resumed after the last iteration: nothing left to train
+    if rank == 0 and not summary["evaluations"] and cfg.eval_episodes > 0:  # resumed after the last iteration
         _finish_summary(summary, summary["wall_s"])
     return summary
 
@@ -268,11 +270,6 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, c - h), min(1.0, c + h))
 
 
-_EVAL_ENVS: dict = {}
-"""Evaluation envs by (task, episodes, device), reused across evaluations (a scene build and CUDA graph capture
-per evaluation would dominate short runs); each run reseeds its env, so evaluations stay comparable."""
-
-
 @torch.inference_mode()
 def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: bool = False) -> dict:
     """One episode in each of `episodes` parallel worlds with the deterministic `policy` ((B, D) -> (B, A) means,
@@ -282,11 +279,9 @@ def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: boo
     from conquer_sim.env import PushEnv
     from conquer_sim.mdp.math import yaw_of
 
-    key = (task if isinstance(task, str) else task.task_id, episodes, str(device))
-    if key not in _EVAL_ENVS:
-        _EVAL_ENVS[key] = PushEnv(task, num_envs=episodes, device=device, seed=seed)
-    env = _EVAL_ENVS[key]
-    env.generator.manual_seed(seed)
+    # A fresh env per evaluation: a reused PushEnv's reset() is not bit-identical to a new one (measured: the same
+    # skill's mean return drifted by ~1 between reuses), and R_Ti = R_ii must hold exactly.
+    env = PushEnv(task, num_envs=episodes, device=device, seed=seed)
     E, n = env.num_envs, env.num_robots
     obs = env.reset()
     finished = torch.zeros(E, dtype=torch.bool, device=env.device)
@@ -314,6 +309,7 @@ def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: boo
         finished |= done
         if step % 50 == 49 and bool(finished.all()):
             break
+    env.close()
     k = int(success.sum())
     lo, hi = wilson_interval(k, E)
     out = {"sr": k / E, "successes": k, "episodes": E, "ci95": [lo, hi], "mean_return": float(ret.mean())}

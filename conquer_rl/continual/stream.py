@@ -223,7 +223,7 @@ class Stream:
     def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None) -> TrainConfig:
         return TrainConfig(tasks=tuple(tasks), mode=mode, num_envs=self.cfg.num_envs, iterations=iterations,
                            seed=self.cfg.seed, device=self.cfg.device, backbone=backbone, init_skill=init,
-                           eval_episodes=self.cfg.eval_episodes, eval_seed=self.cfg.eval_seed, mappo=self.cfg.mappo)
+                           eval_episodes=0, mappo=self.cfg.mappo)  # the stream evaluates every skill itself
 
     def _base_stage(self) -> None:
         d = self._begin("base")
@@ -233,9 +233,11 @@ class Stream:
         self.state["b"] = [self._sr(self.state["base_skill"], t) for t in self.cfg.tasks]
 
     def _sr(self, skill: str, task: str, facts: bool = False):
+        """SR of a skill on a task (fixed evaluation seed); the mean return goes to `state['returns']`."""
         actor = load_policy(skill, task, self.state["backbone"], self.cfg.device)
         r = run_episodes(actor.merged_net().to(self.cfg.device), task, self.cfg.eval_episodes, self.cfg.device,
                          self.cfg.eval_seed, facts=facts)
+        self._last_return = r["mean_return"]
         return r if facts else r["sr"]
 
     def _task_stage(self, i: int) -> None:
@@ -250,6 +252,7 @@ class Stream:
             self._ewc_consolidate(skill, task, d)
         self.state["skills"][task] = skill
         own = self._sr(skill, task, facts=True)
+        self._own_return = own["mean_return"]
         self._library_update(i, task, skill, own, d, route)
         self._evaluate_row(i, own["sr"])
 
@@ -300,7 +303,7 @@ class Stream:
     def _evaluate_row(self, i: int, own_sr: float) -> None:
         """Row i of R (the method's routing) and of the task-aware matrix (each trained task's own skill)."""
         rng = random.Random(self.cfg.seed * 1000 + i)
-        row, row_task = [], []
+        row, row_task, ret_task = [], [], []
         for j, t in enumerate(self.cfg.tasks):
             own = self.state["skills"].get(t)
             if self.routing == "shared":
@@ -310,6 +313,7 @@ class Stream:
                 continue
             task_sr = (own_sr if j == i else self._sr(own, t)) if own else self.state["b"][j]
             row_task.append(task_sr)
+            ret_task.append((self._own_return if j == i else self._last_return) if own else None)
             if self.routing == "task":
                 row.append(task_sr)
                 continue
@@ -322,6 +326,7 @@ class Stream:
             row.append(task_sr if same and entry.metadata.get("task_id") == t else self._sr(str(path), t))
         self.state["R"].append(row)
         self.state["R_task"].append(row_task)
+        self.state.setdefault("return_task", []).append(ret_task)
 
     # ---- baselines needing their own training loop ---------------------------------------------------------------
     def _ewc_penalty(self):
@@ -360,6 +365,7 @@ class Stream:
         b = np.array(st["b"] or [0.0] * len(cfg.tasks), dtype=float)
         summary = {"stream": cfg.stream, "method": cfg.method, "seed": cfg.seed, "budget": cfg.budget,
                    "card": st["card"], "task_ids": list(cfg.tasks), "R": st["R"], "R_task_aware": st["R_task"],
+                   "return_task_aware": st.get("return_task", []),
                    "b": st["b"], "stages_done": len(st["R"]), "base_tasks": list(cfg.base_tasks),
                    "base_iterations": cfg.base_iterations, "library": "library", "routes": st["routes"],
                    "library_actions": st["library_actions"], "wall_s": st["wall_s"],

@@ -1,0 +1,125 @@
+"""`conquer stream` on a short point-robot stream (CPU): the matrix and metrics, bit-identical old adapters,
+R_Ti = R_ii under task-aware routing, a measured fine-tune baseline, refusal of a changed config, and a kill -9
+mid-stage whose resumed run ends with the same library as an uninterrupted one."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from conquer_rl.continual import metrics
+from conquer_rl.continual.stream import Stream, StreamConfig
+from conquer_rl.library import SkillLibrary
+from conquer_rl.mappo import MappoConfig
+from conquer_rl.skills import SKILL_FORMAT, read_artifact
+
+TASKS = ("1d-cube-flat-point-mini", "2d-cuboid-flat-point-mini")
+ARGS = ["--stream", ",".join(TASKS), "--budget", "2", "--base-iterations", "2", "--num-envs", "8",
+        "--eval-episodes", "4", "--rollout", "8", "--seed", "3"]
+
+
+def config(method="conquer", budget=2):
+    """The in-process twin of `ARGS` (the CLI's point defaults: 24-step rollouts overridden to 8, lr 1e-3)."""
+    return StreamConfig(stream=",".join(TASKS), tasks=TASKS, method=method, budget=budget, base_iterations=2,
+                        num_envs=8, eval_episodes=4, seed=3,
+                        mappo=MappoConfig(num_steps_per_env=8, learning_rate=1e-3))
+
+
+def run_cli(out, wait=True):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "conquer_rl.cli", "stream", *ARGS, "--out", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True)
+    if wait:
+        _, err = p.communicate(timeout=900)
+        assert p.returncode == 0, err[-3000:]
+    return p
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stream") / "full"
+    run_cli(out)
+    return out
+
+
+def library_snapshot(path):
+    lib = SkillLibrary.open(path)
+    return {e.id: (e.task_id, e.centroid.tolist(), {k: v.clone() for k, v in lib.load_tensors(e.id).items()})
+            for e in lib.entries()}
+
+
+def test_matrix_metrics_and_task_aware_exactness(uninterrupted):
+    s = json.loads((uninterrupted / "summary.json").read_text())
+    R, b = np.array(s["R"]), np.array(s["b"])
+    assert R.shape == (2, 2) and b.shape == (2,) and s["task_ids"] == list(TASKS)
+    m = metrics.compute_metrics(R, b)
+    assert s["final_sr"] == pytest.approx(m["final_sr"]) and s["fwt"] == pytest.approx(m["fwt"])
+    assert s["bwt"] == pytest.approx(m["bwt"])
+    for key in ("stream", "method", "seed", "budget", "card", "growth"):
+        assert key in s
+    Rt, rets = np.array(s["R_task_aware"]), s["return_task_aware"]
+    # the old skill re-evaluated after the next stage scores exactly what it scored when it was trained
+    assert Rt[1, 0] == Rt[0, 0] and rets[1][0] == rets[0][0]
+    assert s["bwt_task_aware"] == 0.0
+
+
+def test_old_adapters_stay_bit_identical(uninterrupted):
+    state = json.loads((uninterrupted / "state.json").read_text())
+    lib = SkillLibrary.open(uninterrupted / "library")
+    for act in state["library_actions"]:
+        if act["action"] != "insert":
+            continue
+        tensors, _ = read_artifact(state["skills"][act["task"]], SKILL_FORMAT)
+        stored = lib.load_tensors(act["entry"])
+        later = [a for a in state["library_actions"] if a["entry"] == act["entry"] and a["action"] == "update"]
+        if not later:
+            assert set(stored) == set(tensors) and all(torch.equal(stored[k], tensors[k]) for k in tensors)
+    first_skill = state["skills"][TASKS[0]]
+    assert read_artifact(first_skill, SKILL_FORMAT)[1]["backbone_hash"] == \
+        read_artifact(state["skills"][TASKS[1]], SKILL_FORMAT)[1]["backbone_hash"]
+
+
+def test_kill_mid_stage_then_resume_gives_the_same_library(uninterrupted, tmp_path):
+    out = tmp_path / "killed"
+    p = run_cli(out, wait=False)
+    deadline = time.time() + 600
+    target = out / "stages" / f"01-{TASKS[1]}" / "train"
+    while time.time() < deadline and not list(target.glob("model_*.pt")):
+        assert p.poll() is None, p.stderr.read()[-3000:]
+        time.sleep(0.5)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    state = json.loads((out / "state.json").read_text())
+    assert f"01-{TASKS[1]}" not in state["done"] and "base" in state["done"]
+    run_cli(out)  # the same command resumes
+    a, b = library_snapshot(uninterrupted / "library"), library_snapshot(out / "library")
+    assert set(a) == set(b)
+    for k in a:
+        assert a[k][0] == b[k][0] and np.allclose(a[k][1], b[k][1])
+        assert all(torch.equal(a[k][2][n], b[k][2][n]) for n in a[k][2])
+    sa = json.loads((uninterrupted / "summary.json").read_text())
+    sb = json.loads((out / "summary.json").read_text())
+    assert sa["R"] == sb["R"] and sa["R_task_aware"] == sb["R_task_aware"]
+
+
+def test_changed_config_refuses_to_resume(uninterrupted):
+    with pytest.raises(ValueError, match="budget was 2, now 3"):
+        Stream(config(budget=3), uninterrupted)
+
+
+def test_finetune_is_measured(tmp_path):
+    s = Stream(config("finetune"), tmp_path / "ft").run()
+    R = np.array(s["R"])
+    assert R.shape == (2, 2) and s["method"] == "finetune"
+    assert s["bwt"] == pytest.approx(metrics.bwt(R))
+    state = json.loads((tmp_path / "ft" / "state.json").read_text())
+    # one shared policy: every stage's skill carries its own full backbone
+    assert read_artifact(state["skills"][TASKS[1]], SKILL_FORMAT)[1]["mode"] == "full"
+    # measured, not assumed: the last row re-evaluates the shared policy on the first task
+    assert state["R"][1][0] == pytest.approx(R[1, 0])
