@@ -117,13 +117,22 @@ def _cmd_stream(args) -> int:
     if args.rollout:
         mappo = mappo.replace(num_steps_per_env=args.rollout)
     cfg = StreamConfig(stream=stream, tasks=tasks, method=args.method, seed=args.seed, device=device,
-                       budget=args.budget or (30 if point else 500), num_envs=args.num_envs or (64 if point else None),
-                       base_iterations=args.base_iterations or (60 if point else 500),
+                       budget=args.budget or (20 if point else 500), num_envs=args.num_envs or (64 if point else None),
+                       base_iterations=args.base_iterations or (40 if point else 500),
                        eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo)
     out = args.out or f"runs/stream-{stream.replace('/', '_')}-{args.method}-s{args.seed}"
     summary = Stream(cfg, out).run()
     print(format_table(summary))
     print(f"\nsummary: {out}/summary.json   library: {out}/library   report: conquer report {out}")
+    return 0
+
+
+def _cmd_transfer(args) -> int:
+    from .continual.transfer import format_transfer, leave_one_out
+
+    _quiet_warp()
+    result = leave_one_out(args.dir, top_k=args.top_k)
+    print(json.dumps(result, indent=1) if args.json else format_transfer(result))
     return 0
 
 
@@ -188,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "(default: point-mini on CPU, canonical14 on GPU)")
     st.add_argument("--method", default="conquer",
                     choices=["conquer", "finetune", "ewc", "scratch", "multihead", "random", "multitask"])
-    st.add_argument("--budget", type=int, help="MAPPO iterations per task (default 500; 30 for point-mini)")
+    st.add_argument("--budget", type=int, help="MAPPO iterations per task (default 500; 20 for point-mini)")
     st.add_argument("--base-iterations", type=int, help="iterations of the base-training step for theta")
     st.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
     st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
@@ -198,6 +207,13 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--out", help="output directory (default runs/stream-<stream>-<method>-s<seed>); re-running "
                                   "the same command resumes it")
     st.set_defaults(func=_cmd_stream)
+
+    tf = sub.add_parser("transfer", help="leave-one-out transfer study on a finished stream: zero-shot SR of the "
+                                         "semantically nearest other skills vs the rest")
+    tf.add_argument("dir", help="stream output directory")
+    tf.add_argument("--top-k", type=int, default=3)
+    tf.add_argument("--json", action="store_true")
+    tf.set_defaults(func=_cmd_transfer)
 
     from .library_cli import register as register_library
 

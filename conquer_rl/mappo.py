@@ -81,6 +81,20 @@ class ConquerRunner(OnPolicyRunner):
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.logger.git_status_repos = []
 
+    def _configure_multi_gpu(self) -> None:
+        """rsl-rl's torchrun setup (NCCL, one GPU per process); on CPU the same data-parallel path over gloo, so
+        the gradient all-reduce can be tested without GPUs."""
+        world = int(os.getenv("WORLD_SIZE", "1"))
+        if world == 1 or str(self.device).startswith("cuda"):
+            return super()._configure_multi_gpu()
+        self.gpu_world_size, self.is_distributed = world, True
+        self.gpu_local_rank = int(os.getenv("LOCAL_RANK", "0"))
+        self.gpu_global_rank = int(os.getenv("RANK", "0"))
+        self.cfg["multi_gpu"] = {"global_rank": self.gpu_global_rank, "local_rank": self.gpu_local_rank,
+                                 "world_size": world}
+        if not torch.distributed.is_initialized():
+            torch.distributed.init_process_group(backend="gloo", rank=self.gpu_global_rank, world_size=world)
+
     @property
     def actor(self) -> SAGActor:
         return self.alg.get_policy()

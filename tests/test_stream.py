@@ -123,3 +123,20 @@ def test_finetune_is_measured(tmp_path):
     assert read_artifact(state["skills"][TASKS[1]], SKILL_FORMAT)[1]["mode"] == "full"
     # measured, not assumed: the last row re-evaluates the shared policy on the first task
     assert state["R"][1][0] == pytest.approx(R[1, 0])
+
+
+def test_leave_one_out_transfer(uninterrupted):
+    from conquer_rl.continual.transfer import leave_one_out
+
+    r = leave_one_out(uninterrupted, top_k=1)
+    state = json.loads((uninterrupted / "state.json").read_text())
+    assert [t["task"] for t in r["targets"]] == list(TASKS)
+    for t in r["targets"]:
+        own = state["entry_of_task"][t["task"]]
+        assert own not in [c["entry"] for c in t["candidates"]]
+        d = [c["distance"] for c in t["candidates"]]
+        assert d == sorted(d) and all(0.0 <= c["sr"] <= 1.0 for c in t["candidates"])
+    # the first task's skill was the only one in the library when task 2 was routed at stage 0: same SR exactly
+    second = r["targets"][1]["candidates"][0]
+    assert second["source_task"] == TASKS[0] and second["sr"] == state["R"][0][1]
+    assert (uninterrupted / "transfer.json").is_file()

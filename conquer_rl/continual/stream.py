@@ -123,6 +123,17 @@ class Stream:
         self._embedder = None
         self._library = None
 
+    @classmethod
+    def open(cls, out, log=print) -> "Stream":
+        """The stream run in `out`, with the config it was started with."""
+        path = Path(out) / "state.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{out} holds no stream run (no state.json)")
+        c = dict(json.loads(path.read_text())["config"])
+        c["tasks"], c["base_tasks"] = tuple(c["tasks"]), tuple(c["base_tasks"])
+        c["mappo"] = MappoConfig(**c["mappo"])
+        return cls(StreamConfig(**c), out, log=log)
+
     # ---- state -------------------------------------------------------------------------------------------------
     def _open_state(self) -> dict:
         cfg_json = self.cfg.to_json()

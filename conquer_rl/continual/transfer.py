@@ -1,0 +1,54 @@
+"""The paper's leave-one-out transfer study: for each target task, remove its own skill, rank the other skills by
+the semantic distance from the target's pre-execution query to their descriptors, and evaluate every candidate's
+zero-shot SR on the target; report the top-k candidates' mean SR against the rest."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..train import _write_json
+from .stream import Stream
+
+
+def leave_one_out(stream_dir, top_k: int = 3, log=print) -> dict:
+    """Run the study on a finished stream directory; writes and returns `transfer.json`'s content."""
+    stream = Stream.open(stream_dir, log=log)
+    st = stream.state
+    own = st.get("entry_of_task", {})
+    lib = stream.library
+    targets = []
+    for task in stream.cfg.tasks:
+        if task not in own:
+            continue
+        q = stream.query(task)
+        ranked = [(e, d) for e, d in lib.rank(q) if e.id != own[task]]
+        rows = []
+        for e, d in ranked:
+            path = Path(stream_dir) / "stages" / "routing" / f"{e.id}-r{e.revision}.safetensors"
+            if not path.exists():
+                stream._write_entry_skill(e, path)
+            rows.append({"entry": e.id, "source_task": e.task_id, "distance": float(d),
+                         "sr": stream._sr(str(path), task)})
+        top, rest = rows[:top_k], rows[top_k:]
+        mean = (lambda rs: sum(r["sr"] for r in rs) / len(rs) if rs else None)
+        targets.append({"task": task, "candidates": rows, "top_k_mean_sr": mean(top), "rest_mean_sr": mean(rest)})
+        log(f"[transfer] {task}: top-{top_k} SR {mean(top)}, rest {mean(rest)}")
+    tops = [t["top_k_mean_sr"] for t in targets if t["top_k_mean_sr"] is not None]
+    rests = [t["rest_mean_sr"] for t in targets if t["rest_mean_sr"] is not None]
+    out = {"stream": stream.cfg.stream, "method": stream.cfg.method, "top_k": top_k, "targets": targets,
+           "top_k_mean_sr": sum(tops) / len(tops) if tops else None,
+           "rest_mean_sr": sum(rests) / len(rests) if rests else None}
+    _write_json(Path(stream_dir) / "transfer.json", out)
+    return out
+
+
+def format_transfer(result: dict) -> str:
+    lines = [f"leave-one-out transfer ({result['method']}, top-{result['top_k']} by semantic distance)"]
+    for t in result["targets"]:
+        cands = ", ".join(f"{c['source_task']} d={c['distance']:.3f} SR={100 * c['sr']:.1f}%" for c in t["candidates"])
+        lines.append(f"  {t['task']}: {cands}")
+    fmt = (lambda v: "n/a" if v is None else f"{100 * v:.1f}%")
+    lines.append(f"mean SR of the top-{result['top_k']}: {fmt(result['top_k_mean_sr'])}; "
+                 f"of the rest: {fmt(result['rest_mean_sr'])}")
+    return "\n".join(lines)
