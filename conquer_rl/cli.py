@@ -119,7 +119,8 @@ def _cmd_stream(args) -> int:
     cfg = StreamConfig(stream=stream, tasks=tasks, method=args.method, seed=args.seed, device=device,
                        budget=args.budget or (20 if point else 500), num_envs=args.num_envs or (64 if point else None),
                        base_iterations=args.base_iterations or (40 if point else 500),
-                       eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo)
+                       eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo,
+                       resume_within_stage=device.startswith("cuda"))
     out = args.out or f"runs/stream-{stream.replace('/', '_')}-{args.method}-s{args.seed}"
     summary = Stream(cfg, out).run()
     print(format_table(summary))

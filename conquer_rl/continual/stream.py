@@ -86,6 +86,9 @@ class StreamConfig:
     ewc_decay: float = 0.9
     multitask_round: int = 0
     """Iterations per task per round for `multitask` (0: budget // 5)."""
+    resume_within_stage: bool = False
+    """Continue an interrupted stage's training from its last rsl-rl checkpoint instead of restarting the stage (for
+    GPU calls shorter than one stage; the resumed stage is then not bit-identical to an uninterrupted one)."""
     mappo: MappoConfig = field(default_factory=MappoConfig)
 
     def to_json(self) -> dict:
@@ -162,7 +165,7 @@ class Stream:
     def _begin(self, stage: str) -> Path:
         """Fresh directory for `stage` (a partial one from a killed run is removed; the library is restored)."""
         d = self.out / "stages" / stage
-        if d.exists():
+        if d.exists() and not self.cfg.resume_within_stage:
             shutil.rmtree(d)
         backup = self.out / f"library.before-{stage}"
         lib = self.out / "library"
@@ -174,6 +177,9 @@ class Stream:
         elif lib.exists():
             shutil.copytree(lib, backup)
         return d
+
+    def _resumable(self, run_dir: Path) -> bool:
+        return self.cfg.resume_within_stage and (run_dir / "config.json").is_file()
 
     # ---- semantics -----------------------------------------------------------------------------------------------
     @property
@@ -238,7 +244,8 @@ class Stream:
 
     def _base_stage(self) -> None:
         d = self._begin("base")
-        train(self._train_cfg(self.cfg.base_tasks, "base", self.cfg.base_iterations), d, log=self.log)
+        train(self._train_cfg(self.cfg.base_tasks, "base", self.cfg.base_iterations), d, log=self.log,
+              resume=self._resumable(d))
         self.state["backbone"] = str(d / "backbone.safetensors")
         self.state["base_skill"] = str(d / "skill.safetensors")
         self.state["b"] = [self._sr(self.state["base_skill"], t) for t in self.cfg.tasks]
@@ -257,7 +264,7 @@ class Stream:
         init, route = self._init_skill(i, d)
         cfg = self._train_cfg([task], self.mode, self.cfg.budget, self.state["backbone"], init)
         ewc = self._ewc_penalty() if self.cfg.method == "ewc" else None
-        train(cfg, d / "train", log=self.log, regularizer=ewc)
+        train(cfg, d / "train", log=self.log, regularizer=ewc, resume=self._resumable(d / "train"))
         skill = str(d / "train" / "skill.safetensors")
         if self.cfg.method == "ewc":
             self._ewc_consolidate(skill, task, d)
