@@ -128,9 +128,6 @@ class PushEnv:
         self.hold_counter = f(E, dtype=torch.long, device=dev)
         self.progress_enabled = torch.ones(E, dtype=torch.bool, device=dev)
         self.prev_distance = f(E, device=dev)
-        self.contact_stale = torch.ones(E, dtype=torch.bool, device=dev)
-        """Worlds reset since the last physics step: the contact buffers still hold the previous episode's
-        contacts, so the first observation of an episode reports no robot-object contact."""
         self.target_pos = f(E, 3, device=dev)
         self.object_mass = torch.full((E,), self.spec.object.mass, device=dev)
         self.feet_air = f(E, n, len(feet), device=dev)
@@ -192,7 +189,6 @@ class PushEnv:
         for buf in (self.episode_step, self.hold_counter, self.episode_return):
             buf.masked_fill_(mask, 0)
         self.progress_enabled |= mask
-        self.contact_stale |= mask
         m3 = mask[:, None, None]
         for buf in (self.actions, self.last_actions, self.prev_joint_vel, self.feet_air):
             buf.copy_(torch.where(m3, 0.0, buf))
@@ -223,8 +219,7 @@ class PushEnv:
         dist = (obj[:, None, :2] - self.target_pos[:, None, :2]).norm(dim=-1)[:, 0]
         return obs_terms.PushState(
             base_pos=base[..., :3], base_quat=base[..., 3:7], base_lin_vel=vel[..., :3], base_ang_vel=vel[..., 3:6],
-            joint_pos_rel=jp, joint_vel=jv, prev_action=self.actions,
-            object_force=torch.where(self.contact_stale[:, None, None], 0.0, self.sim.robot_object_forces()),
+            joint_pos_rel=jp, joint_vel=jv, prev_action=self.actions, object_force=self.sim.robot_object_forces(),
             object_pos=obj[:, :3], object_quat=obj[:, 3:7], object_lin_vel=ovel[:, :3], object_ang_vel=ovel[:, 3:6],
             target_pos=self.target_pos, in_tolerance=dist <= self.spec.success.tolerance, object_mass=self.object_mass,
             half_extents=self.half_extents, face_normals=self.face_normals, face_offsets=self.face_offsets,
@@ -277,7 +272,6 @@ class PushEnv:
         self._apply_actions(a)
         ev.apply_interval(self)
         self.sim.step()
-        self.contact_stale.zero_()
         self.episode_step += 1
         st = self._gather()
         E, n = self.num_envs, self.num_robots

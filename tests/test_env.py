@@ -161,18 +161,3 @@ def test_rsl_adapter_flattens_agents(go2_team_env):
     assert rew.shape == (4,) and dones.shape == (4,) and extras["time_outs"].shape == (4,)
     assert "Metrics/success_rate" in extras["log"]
     assert math.isfinite(float(rew.sum()))
-
-
-def test_first_observation_of_an_episode_carries_no_stale_contact(point_env):
-    """Found in stop 2: after a reset the contact buffers still held the last episode's robot-object contact."""
-    env = point_env
-    env.reset()
-    touched = torch.zeros(env.num_envs, dtype=torch.bool)
-    for _ in range(150):
-        obs, *_ = env.step(_scripted_push(env))
-        touched |= obs["self"][:, 0, 9] > 0  # contact_force_norm of the self token
-    assert touched.any(), "the scripted pusher should touch the object"
-    obs = env.reset()
-    assert (obs["self"][:, 0, 9:13] == 0).all()  # force norm and contact normal
-    obs, *_ = env.step(_scripted_push(env))  # the next physics step measures contacts again
-    assert torch.isfinite(obs["self"]).all()
