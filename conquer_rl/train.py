@@ -73,9 +73,15 @@ def _write_json(path: Path, data) -> None:
     os.replace(tmp, path)
 
 
-def _latest_checkpoint(out: Path) -> Path | None:
+def _checkpoints(out: Path) -> list[Path]:
+    """rsl-rl checkpoints `model_<it>.pt` of a run directory, oldest first."""
     found = [(int(m.group(1)), p) for p in out.glob("model_*.pt") if (m := re.fullmatch(r"model_(\d+)\.pt", p.name))]
-    return max(found)[1] if found else None
+    return [p for _, p in sorted(found)]
+
+
+def _latest_checkpoint(out: Path) -> Path | None:
+    found = _checkpoints(out)
+    return found[-1] if found else None
 
 
 def _distributed() -> tuple[int, int, int]:
@@ -205,9 +211,7 @@ def _prepare_out(out: Path, cfg_json: dict, resume: bool) -> None:
 
 def _prune_checkpoints(out: Path, keep: int) -> None:
     """Keep the newest `keep` rsl-rl checkpoints (each holds the optimizer state, so runs stay resumable)."""
-    found = sorted((int(m.group(1)), p) for p in out.glob("model_*.pt")
-                   if (m := re.fullmatch(r"model_(\d+)\.pt", p.name)))
-    for _, p in found[:-keep]:
+    for p in _checkpoints(out)[:-keep]:
         p.unlink()
 
 
