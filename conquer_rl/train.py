@@ -283,8 +283,9 @@ def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: boo
     from conquer_sim.env import PushEnv
     from conquer_sim.mdp.math import yaw_of
 
-    # A fresh env per evaluation: a reused PushEnv's reset() is not bit-identical to a new one (measured: the same
-    # skill's mean return drifted by ~1 between reuses), and R_Ti = R_ii must hold exactly.
+    # A fresh env per evaluation keeps every evaluation independent of what ran before (R_Ti = R_ii must hold
+    # exactly). A reused env drifted until stop 2 found the cause: the first observation after a reset carried the
+    # previous episode's contacts (fixed in PushEnv: `contact_stale`).
     env = PushEnv(task, num_envs=episodes, device=device, seed=seed)
     E, n = env.num_envs, env.num_robots
     obs = env.reset()

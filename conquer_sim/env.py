@@ -10,6 +10,7 @@ action check (`check_actions=True`, a NaN/inf test that must raise).
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -31,6 +32,27 @@ ACTION_CLIP = 100.0
 """Actions are clipped to +-ACTION_CLIP (rsl-rl's clip_actions default for Isaac Lab envs)."""
 SPAWN_JITTER = (0.05, 0.1)
 """Reset noise of robot starts: m in x/y, rad in yaw (on top of the ring layout, rotated with the object's yaw)."""
+
+
+def fused(fn, compile: bool):
+    """`fn` compiled with `torch.compile` (static shapes) when `compile`, falling back to eager with a warning if
+    the compiler is unusable on this machine (e.g. no Triton or C compiler); `fn` itself otherwise."""
+    if not compile:
+        return fn
+    compiled = torch.compile(fn, dynamic=False)
+    state = {"fn": compiled}
+
+    def call(*args):
+        try:
+            return state["fn"](*args)
+        except Exception as err:  # noqa: BLE001 - any compiler failure; eager re-raises real errors
+            if state["fn"] is fn:
+                raise
+            warnings.warn(f"torch.compile of {fn.__name__} failed ({type(err).__name__}: {err}); running eager")
+            state["fn"] = fn
+            return fn(*args)
+
+    return call
 
 
 def height_scan_grid() -> torch.Tensor:
@@ -55,7 +77,8 @@ class PushEnv:
 
     def __init__(self, spec: TaskSpec | str, num_envs: int | None = None, device: str = "cpu", seed: int = 0,
                  events: ev.EventConfig | None = None, reward_cfg: rew.RewardConfig | None = None,
-                 settings: SolverSettings | None = None, use_cuda_graph: bool = True, check_actions: bool = True):
+                 settings: SolverSettings | None = None, use_cuda_graph: bool = True, check_actions: bool = True,
+                 compile: bool | None = None):
         self.spec = get_task(spec) if isinstance(spec, str) else spec
         self.num_envs = num_envs or self.spec.default_num_envs
         self.num_robots = self.spec.num_robots
@@ -71,6 +94,11 @@ class PushEnv:
         self.sim = Simulator(self.scene, use_cuda_graph=use_cuda_graph, external_wrenches=False)
         self.device = self.sim.view(self.sim.state_0.body_q).device
         self._closed = False
+        compile = self.device.type == "cuda" if compile is None else compile
+        self._tokens = fused(obs_terms.tokens, compile)
+        self._reward_terms = fused(rew.step_terms, compile)
+        """Observation and reward terms: ~1000 small torch ops per step, fused by `torch.compile` on CUDA (the
+        eager ops are launch-bound there); eager on CPU, where kernel fusion buys little and compiling costs."""
         self._init_buffers(seed)
         ev.apply_startup(self)
         self.reset()
@@ -128,16 +156,21 @@ class PushEnv:
         self.hold_counter = f(E, dtype=torch.long, device=dev)
         self.progress_enabled = torch.ones(E, dtype=torch.bool, device=dev)
         self.prev_distance = f(E, device=dev)
+        self.contact_stale = torch.ones(E, dtype=torch.bool, device=dev)
+        """Worlds reset since the last physics step: the contact sensors still hold the previous episode's
+        contacts, so the first observation of an episode reports no robot-object contact."""
         self.target_pos = f(E, 3, device=dev)
         self.object_mass = torch.full((E,), self.spec.object.mass, device=dev)
         self.feet_air = f(E, n, len(feet), device=dev)
         self.feet_contact = torch.zeros(E, n, len(feet), dtype=torch.bool, device=dev)
-        self.episode_sums = {k: f(E, device=dev) for k in rew.WEIGHTS}
+        self.term_names = [k for k in rew.WEIGHTS if self.reward_cfg.weights.get(k, 0.0) != 0.0]
+        self.episode_sums = f(len(self.term_names), E, device=dev)
+        """(K, E) per-term episode sums (team mean over robots) in the order of `term_names`."""
         self.episode_return = f(E, device=dev)
         self.nan_resets = f((), dtype=torch.long, device=dev)
         self.episodes_done = f((), dtype=torch.long, device=dev)
         self.episodes_succeeded = f((), dtype=torch.long, device=dev)
-        self._log_keys = list(rew.WEIGHTS) + ["success", "fall", "time_out", "return"]
+        self._log_keys = self.term_names + ["success", "fall", "time_out", "return"]
         self._log_sums = f(len(self._log_keys), device=dev)
         self._log_count = f((), device=dev)
         self.log_decay = 0.99
@@ -189,18 +222,18 @@ class PushEnv:
         for buf in (self.episode_step, self.hold_counter, self.episode_return):
             buf.masked_fill_(mask, 0)
         self.progress_enabled |= mask
+        self.contact_stale |= mask
         m3 = mask[:, None, None]
         for buf in (self.actions, self.last_actions, self.prev_joint_vel, self.feet_air):
             buf.copy_(torch.where(m3, 0.0, buf))
         self.feet_contact &= ~m3
-        for v in self.episode_sums.values():
-            v.masked_fill_(mask, 0.0)
+        self.episode_sums.masked_fill_(mask, 0.0)
         ev.apply_reset(self, mask)
 
     def reset(self) -> dict:
         """Reset every world and return the observations."""
         self._reset_worlds(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
-        return self._observe(self._gather())[0]
+        return self._observe(self._gather())
 
     # ------------------------------------------------------------------------------------------------------------
     def _gather(self) -> obs_terms.PushState:
@@ -219,23 +252,15 @@ class PushEnv:
         dist = (obj[:, None, :2] - self.target_pos[:, None, :2]).norm(dim=-1)[:, 0]
         return obs_terms.PushState(
             base_pos=base[..., :3], base_quat=base[..., 3:7], base_lin_vel=vel[..., :3], base_ang_vel=vel[..., 3:6],
-            joint_pos_rel=jp, joint_vel=jv, prev_action=self.actions, object_force=self.sim.robot_object_forces(),
+            joint_pos_rel=jp, joint_vel=jv, prev_action=self.actions,
+            object_force=torch.where(self.contact_stale[:, None, None], 0.0, self.sim.robot_object_forces()),
             object_pos=obj[:, :3], object_quat=obj[:, 3:7], object_lin_vel=ovel[:, :3], object_ang_vel=ovel[:, 3:6],
             target_pos=self.target_pos, in_tolerance=dist <= self.spec.success.tolerance, object_mass=self.object_mass,
             half_extents=self.half_extents, face_normals=self.face_normals, face_offsets=self.face_offsets,
             height_scan=self.scene.height_at(pts))
 
-    def _observe(self, st: obs_terms.PushState) -> tuple[dict, torch.Tensor]:
-        emb = self.embodiment
-        self_tok = obs_terms.self_token(st, emb)
-        ally = obs_terms.ally_tokens(st, emb)
-        goal = obs_terms.goal_token(st)
-        E, n = self.num_envs, self.num_robots
-        flat = torch.cat([self_tok, ally.reshape(E, n, -1), goal], dim=-1)
-        obs = {"policy": flat, "self": self_tok, "ally": ally, "goal": goal,
-               "team": obs_terms.team_state(st, self_tok)}
-        bad = ~torch.isfinite(flat).reshape(E, -1).all(dim=1)
-        return obs, bad
+    def _observe(self, st: obs_terms.PushState) -> dict:
+        return self._tokens(st, self.embodiment)
 
     # ------------------------------------------------------------------------------------------------------------
     def _validate(self, actions) -> torch.Tensor:
@@ -272,6 +297,7 @@ class PushEnv:
         self._apply_actions(a)
         ev.apply_interval(self)
         self.sim.step()
+        self.contact_stale.zero_()
         self.episode_step += 1
         st = self._gather()
         E, n = self.num_envs, self.num_robots
@@ -313,27 +339,26 @@ class PushEnv:
             progress=progress, success_event=success, fall_event=fall, progress_enabled=self.progress_enabled.clone(),
             remaining_steps=(self.max_episode_steps - self.episode_step).clamp(min=0),
             coverage_radius=self.coverage_radius, dt=self.dt)
-        terms = rew.weighted(rew.compute_terms(inputs, self.reward_cfg), self.reward_cfg, self.dt)
-        reward = torch.stack(list(terms.values()), dim=0).sum(dim=0)  # (E, n)
+        terms = self._reward_terms(inputs, self.reward_cfg, self.dt)
+        stacked = torch.stack([terms[k] for k in self.term_names], dim=0)  # (K, E, n)
+        reward = stacked.sum(dim=0)  # (E, n)
+        team_terms = stacked.mean(dim=2)  # (K, E)
         self.progress_enabled &= ~success
-        for k, v in terms.items():
-            self.episode_sums[k] += v.mean(dim=1)
+        self.episode_sums += team_terms
         self.episode_return += reward.mean(dim=1)
 
-        obs, bad_obs = self._observe(st)
-        broken = nonfinite | bad_obs
-        reward = torch.where(broken[:, None], 0.0, reward)
-        terminated = success | fall | broken
+        reward = torch.where(nonfinite[:, None], 0.0, reward)
+        terminated = success | fall | nonfinite
         done = terminated | time_out
-        info = self._episode_bookkeeping(done, success, fall, time_out, broken)
+        info = self._episode_bookkeeping(done, success, fall, time_out, nonfinite)
         info["time_outs"] = time_out
-        info["reward_terms"] = {k: v.mean(dim=1) for k, v in terms.items()}
-        # auto-reset: observations of reset worlds are those of their new episode (rsl-rl / Isaac Lab convention)
+        info["reward_terms"] = dict(zip(self.term_names, team_terms.unbind(0)))
+        # auto-reset, then one observation of every world: reset worlds show their new episode (rsl-rl / Isaac Lab
+        # convention; rsl-rl bootstraps time-outs from the values it already has, so no terminal observation is kept)
         self._reset_worlds(done)
-        obs_new, _ = self._observe(self._gather())
-        obs = {k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), obs_new[k], v) for k, v in obs.items()}
+        obs = self._observe(self._gather())
         for k in obs:
-            obs[k] = obs[k].nan_to_num(0.0, 0.0, 0.0)  # a broken world's last observation never reaches a learner
+            obs[k] = obs[k].nan_to_num(0.0, 0.0, 0.0)  # a broken world's observation never reaches a learner
         return obs, reward, terminated, time_out, info
 
     def _episode_bookkeeping(self, done, success, fall, time_out, broken) -> dict:
@@ -341,14 +366,13 @@ class PushEnv:
         self.nan_resets += broken.sum()
         self.episodes_done += done.sum()
         self.episodes_succeeded += success.sum()
-        ends = torch.stack([(v * d).sum() for v in self.episode_sums.values()]
-                           + [success.float().sum(), fall.float().sum(), time_out.float().sum(),
-                              (self.episode_return * d).sum()])
+        ends = torch.cat([self.episode_sums @ d, torch.stack([success.float().sum(), fall.float().sum(),
+                                                              time_out.float().sum(), self.episode_return @ d])])
         self._log_sums.mul_(self.log_decay).add_(ends)
         self._log_count.mul_(self.log_decay).add_(d.sum())
         means = self._log_sums / self._log_count.clamp(min=1e-6)
         named = dict(zip(self._log_keys, means.unbind()))
-        log = {f"Episode_Reward/{k}": named[k] for k in rew.WEIGHTS}
+        log = {f"Episode_Reward/{k}": named[k] for k in self.term_names}
         log["Metrics/success_rate"] = named["success"]
         log["Metrics/fall_rate"] = named["fall"]
         log["Metrics/time_out_rate"] = named["time_out"]

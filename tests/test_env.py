@@ -161,3 +161,46 @@ def test_rsl_adapter_flattens_agents(go2_team_env):
     assert rew.shape == (4,) and dones.shape == (4,) and extras["time_outs"].shape == (4,)
     assert "Metrics/success_rate" in extras["log"]
     assert math.isfinite(float(rew.sum()))
+
+
+def test_first_observation_of_an_episode_carries_no_stale_contact(point_env):
+    """Found in stop 2: after a reset the contact buffers still held the last episode's robot-object contact."""
+    env = point_env
+    env.reset()
+    touched = torch.zeros(env.num_envs, dtype=torch.bool)
+    for _ in range(150):
+        obs, *_ = env.step(_scripted_push(env))
+        touched |= obs["self"][:, 0, 9] > 0  # contact_force_norm of the self token
+    assert touched.any(), "the scripted pusher should touch the object"
+    obs = env.reset()
+    assert (obs["self"][:, 0, 9:13] == 0).all()  # force norm and contact normal
+    obs, *_ = env.step(_scripted_push(env))  # the next physics step measures contacts again
+    assert torch.isfinite(obs["self"]).all()
+
+
+def test_compiled_terms_match_eager():
+    """`torch.compile` of the observation and reward terms (the CUDA default) traces each whole and changes nothing:
+    checked with the eager backend, which runs Dynamo's graph capture without code generation."""
+    import torch._dynamo
+
+    from conquer_sim.env import fused
+    from conquer_sim.mdp import observations as obs_terms
+    from conquer_sim.mdp import rewards as rew
+
+    torch._dynamo.reset()
+    env = PushEnv("2d-cuboid-flat-point-mini", num_envs=4, seed=3)
+    captured = {}
+    original = env._reward_terms
+    env._reward_terms = lambda *args: captured.setdefault("args", args) and original(*args)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        env.step(torch.rand(env.num_envs, env.num_robots, env.action_dim, generator=g) * 2 - 1)
+    st = env._gather()
+    eager = obs_terms.tokens(st, env.embodiment)
+    for k, v in torch.compile(obs_terms.tokens, backend="eager", fullgraph=True)(st, env.embodiment).items():
+        assert torch.equal(v, eager[k]), k
+    eager = rew.step_terms(*captured["args"])
+    for k, v in torch.compile(rew.step_terms, backend="eager", fullgraph=True)(*captured["args"]).items():
+        assert torch.equal(v, eager[k]), k
+    assert set(eager) == set(env.term_names) == set(rew.WEIGHTS)
+    assert fused(obs_terms.tokens, False) is obs_terms.tokens

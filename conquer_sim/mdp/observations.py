@@ -141,3 +141,14 @@ def team_state(s: PushState, self_tok: torch.Tensor) -> torch.Tensor:
     obj = torch.cat([s.target_pos - s.object_pos, s.object_lin_vel, s.object_ang_vel, s.object_quat,
                      s.object_mass[:, None], s.half_extents.expand(E, 3), s.in_tolerance[:, None].float()], dim=-1)
     return torch.cat([robots, obj], dim=-1)
+
+
+def tokens(s: PushState, emb: Embodiment) -> dict[str, torch.Tensor]:
+    """All observation groups of one step: the flat per-robot vector `policy` (E, n, D) = [self; allies; goal],
+    the split SAG tokens `self`, `ally` (E, n, n-1, A), `goal`, and the centralized `team` state (E, T)."""
+    self_tok = self_token(s, emb)
+    ally = ally_tokens(s, emb)
+    goal = goal_token(s)
+    E, n = self_tok.shape[:2]
+    flat = torch.cat([self_tok, ally.reshape(E, n, -1), goal], dim=-1)
+    return {"policy": flat, "self": self_tok, "ally": ally, "goal": goal, "team": team_state(s, self_tok)}
