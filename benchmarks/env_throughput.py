@@ -2,6 +2,8 @@
 physics-only throughput of the same scene in the same process, on one device.
 
     python benchmarks/env_throughput.py --device cuda --worlds 4096 --robots 1 2 3 --out benchmarks/results/env.json
+
+`--compile both` (default) times the env with its observation/reward terms eager and through `torch.compile`.
 """
 
 import argparse
@@ -28,6 +30,7 @@ def main():
     p.add_argument("--terrain", default="flat")
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--out", default=None)
+    p.add_argument("--compile", choices=["on", "off", "both"], default="both")
     a = p.parse_args()
     wp.config.quiet = True
     results = []
@@ -35,31 +38,35 @@ def main():
         shape, size, mass = TASK_FOR[r]
         spec = make_task(r, shape, size, mass, a.terrain)
         phys = hold_pose(spec, a.worlds, 1.0, a.device, timed_steps=a.steps)
-        env = PushEnv(spec, num_envs=a.worlds, device=a.device)
-        g = torch.Generator(device=env.device).manual_seed(0)
-        acts = [torch.randn(env.num_envs, env.num_robots, env.action_dim, generator=g, device=env.device) * 0.3
-                for _ in range(8)]
-        for k in range(20):  # warm-up: graph capture, caches
-            env.step(acts[k % 8])
-        wp.synchronize_device(env.sim.device)
-        t0 = time.perf_counter()
-        for k in range(a.steps):
-            env.step(acts[k % 8])
-        wp.synchronize_device(env.sim.device)
-        dt = time.perf_counter() - t0
-        rate = a.steps * a.worlds / dt
-        rep = {"task": spec.task_id, "num_robots": r, "num_envs": a.worlds, "terrain": a.terrain,
-               "device": str(env.device), "device_name": phys["device_name"], "steps": a.steps,
-               "env_steps_per_s": round(rate, 1), "robot_steps_per_s": round(rate * r, 1),
-               "physics_only_steps_per_s": phys["control_steps_per_s"],
-               "ratio_to_physics": round(rate / phys["control_steps_per_s"], 3),
-               "nan_resets": int(env.nan_resets), "episodes_done": int(env.episodes_done)}
-        print("RESULT", json.dumps(rep), flush=True)
-        results.append(rep)
-        if a.out:
-            os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
-            json.dump({"benchmark": "env_throughput", "results": results}, open(a.out, "w"), indent=1)
-        del env
+        for compiled in {"on": [True], "off": [False], "both": [False, True]}[a.compile]:
+            env = PushEnv(spec, num_envs=a.worlds, device=a.device, compile=compiled)
+            g = torch.Generator(device=env.device).manual_seed(0)
+            acts = [torch.randn(env.num_envs, env.num_robots, env.action_dim, generator=g, device=env.device) * 0.3
+                    for _ in range(8)]
+            t0 = time.perf_counter()
+            for k in range(20):  # warm-up: graph capture, compilation, caches
+                env.step(acts[k % 8])
+            wp.synchronize_device(env.sim.device)
+            warmup_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for k in range(a.steps):
+                env.step(acts[k % 8])
+            wp.synchronize_device(env.sim.device)
+            dt = time.perf_counter() - t0
+            rate = a.steps * a.worlds / dt
+            rep = {"task": spec.task_id, "num_robots": r, "num_envs": a.worlds, "terrain": a.terrain,
+                   "device": str(env.device), "device_name": phys["device_name"], "compiled": compiled,
+                   "warmup_s": round(warmup_s, 1), "steps": a.steps, "step_ms": round(dt / a.steps * 1e3, 3),
+                   "env_steps_per_s": round(rate, 1), "robot_steps_per_s": round(rate * r, 1),
+                   "physics_only_steps_per_s": phys["control_steps_per_s"],
+                   "ratio_to_physics": round(rate / phys["control_steps_per_s"], 3),
+                   "nan_resets": int(env.nan_resets), "episodes_done": int(env.episodes_done)}
+            print("RESULT", json.dumps(rep), flush=True)
+            results.append(rep)
+            if a.out:
+                os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
+                json.dump({"benchmark": "env_throughput", "results": results}, open(a.out, "w"), indent=1)
+            del env
     return 0
 
 

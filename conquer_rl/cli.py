@@ -69,7 +69,7 @@ def _cmd_train(args) -> int:
                       device=args.device, backbone=args.backbone, init_skill=args.init, eval_every=args.eval_every,
                       eval_episodes=args.eval_episodes, eval_initial=args.eval_initial, mappo=mappo)
     out = args.out or f"runs/{'+'.join(tasks)}-{mode}-s{args.seed}"
-    summary = train(cfg, out, resume=args.resume)
+    summary = train(cfg, out, resume=args.resume, compile=args.compile)
     keys = ("task", "mode", "card", "iterations", "env_steps", "env_steps_per_s", "collect_share", "final_sr",
             "wall_s", "backbone_hash")
     print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
@@ -173,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--eval-episodes", type=int, default=128, help="held-out episodes per evaluation")
     tr.add_argument("--eval-initial", action="store_true", help="also evaluate before training")
     tr.add_argument("--save-interval", type=int, default=50, help="iterations between checkpoints")
+    tr.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                    help="torch.compile the networks (default: on CUDA only)")
     tr.set_defaults(func=_cmd_train)
 
     e = sub.add_parser("eval", help="success rate of a skill on a task, with a 95%% confidence interval")

@@ -102,9 +102,12 @@ def make_vec_env(tasks, num_envs: int | None, device: str, seed: int):
 
 
 # --------------------------------------------------------------------------------------------------------------
-def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularizer=None) -> dict:
+def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularizer=None,
+          compile: bool | None = None) -> dict:
     """Run MAPPO for `cfg`, writing the run directory; returns the summary. `regularizer` (e.g. the EWC penalty)
-    gets `install(runner)` before training."""
+    gets `install(runner)` before training. `compile` (default: on CUDA) runs the actor and critic networks through
+    `torch.compile`, forward and backward: their ~10^3 small kernels per minibatch are launch-bound on a GPU. It is
+    a speed setting, not part of the run's config (a run may resume with it changed)."""
     if cfg.mode not in TRAIN_MODES:
         raise ValueError(f"--mode {cfg.mode!r}: use one of {TRAIN_MODES}")
     if cfg.mode != "base" and not cfg.backbone:
@@ -132,6 +135,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
     if cfg.init_skill:
         load_skill(cfg.init_skill, actor, critic)
     parent = backbone_hash(actor)
+    compile = str(device).startswith("cuda") if compile is None else compile
+    if compile:
+        actor.mlp.compile()
+        critic.mlp.compile()
     if regularizer is not None:
         regularizer.install(runner)
     timing = {"collect_s": 0.0, "learn_s": 0.0}
@@ -152,8 +159,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
     t_start = time.perf_counter()
     wall_before = summary["wall_s"]
     card = card_name(device)
-    if summary.get("cards", [{}])[-1].get("card") != card:  # a resumed run may continue on another card
-        summary.setdefault("cards", []).append({"from_iteration": runner.current_learning_iteration, "card": card})
+    last = summary.get("cards", [{}])[-1]
+    if (last.get("card"), last.get("compiled", False)) != (card, compile):  # a resumed run may change card or speed
+        summary.setdefault("cards", []).append({"from_iteration": runner.current_learning_iteration, "card": card,
+                                                "compiled": compile})
     if rank == 0 and cfg.eval_initial and not summary["evaluations"]:
         ev = {"iteration": 0, "env_steps": 0}
         ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed))
