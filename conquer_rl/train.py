@@ -137,8 +137,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
     parent = backbone_hash(actor)
     compile = str(device).startswith("cuda") if compile is None else compile
     if compile:
-        actor.mlp.compile()
-        critic.mlp.compile()
+        compile = compile_networks(actor, critic, view.get_observations(), log)
     if regularizer is not None:
         regularizer.install(runner)
     timing = {"collect_s": 0.0, "learn_s": 0.0}
@@ -227,6 +226,24 @@ def _prune_checkpoints(out: Path, keep: int) -> None:
 def _load_summary(out: Path) -> dict | None:
     p = out / "summary.json"
     return json.loads(p.read_text()) if p.is_file() else None
+
+
+def compile_networks(actor, critic, obs, log=print) -> bool:
+    """`torch.compile` the actor's and critic's networks in place (state-dict keys unchanged), checked by one
+    forward and backward pass on `obs`; if the compiler is unusable on this machine, both stay eager (warned)."""
+    actor.mlp.compile()
+    critic.mlp.compile()
+    try:
+        (actor(obs).sum() + critic(obs).sum()).backward()
+        return True
+    except Exception as err:  # noqa: BLE001 - any compiler failure (no Triton, no C compiler, ...)
+        log(f"warning: torch.compile unusable here ({type(err).__name__}: {str(err)[:200]}); training eager")
+        for net in (actor.mlp, critic.mlp):
+            net._compiled_call_impl = None
+        return False
+    finally:
+        actor.zero_grad(set_to_none=True)
+        critic.zero_grad(set_to_none=True)
 
 
 def _time_iterations(runner: ConquerRunner, timing: dict) -> None:

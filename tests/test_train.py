@@ -109,12 +109,52 @@ def test_multitask_batch_pads_team_sizes():
 
 def test_point_policy_learns_on_cpu(tmp_path):
     """A few minutes of MAPPO on 2 cores must beat the untrained policy's held-out return by a clear margin.
-    (CPU settings: 24-step rollouts and lr 1e-3 instead of the paper's 48 / 3e-4, to fit the test budget.)"""
-    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=128, iterations=40, eval_episodes=32, eval_initial=True,
-                      mappo=MappoConfig(num_steps_per_env=24, learning_rate=1e-3, save_interval=1000))
+    (CPU settings: 24-step rollouts, lr 1e-3 and initial std 0.5 instead of the paper's 48 / 3e-4 / 1.0, to fit
+    the test budget. Measured gains at 80 iterations: 3.2 and 4.8 (two seeds); at 40 iterations the gain ranged
+    from 0.6 to 4.6 run to run, too thin for a 1.5 margin.)"""
+    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=128, iterations=80, eval_episodes=32, eval_initial=True,
+                      mappo=MappoConfig(num_steps_per_env=24, learning_rate=1e-3, init_std=0.5, save_interval=1000))
     s = train(cfg, tmp_path / "learn")
     before, after = s["evaluations"][0], s["evaluations"][-1]
     r0 = before["per_task"][TASK]["mean_return"]
     r1 = after["per_task"][TASK]["mean_return"]
     print(f"held-out return {r0:.2f} -> {r1:.2f}; SR {before['sr']:.3f} -> {after['sr']:.3f}")
     assert r1 > r0 + 1.5, (r0, r1)
+
+
+def test_compiled_networks_train_and_record_it(tmp_path, monkeypatch):
+    """`compile=True` (the CUDA default) runs both networks through torch.compile, forward and backward, and the
+    summary says so. The eager backend keeps this fast on 2 cores; it runs Dynamo's capture and AOTAutograd's
+    backward split, not code generation (checked numerically on the GPU in the run summaries)."""
+    import torch._dynamo
+
+    original = torch.nn.Module.compile
+    compiled = []
+
+    def eager_compile(module, *args, **kwargs):
+        compiled.append(type(module).__name__)
+        return original(module, *args, backend="aot_eager", **kwargs)
+
+    monkeypatch.setattr(torch.nn.Module, "compile", eager_compile)
+    torch._dynamo.reset()
+    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=4, iterations=1, eval_episodes=0, mappo=SMALL)
+    s = train(cfg, tmp_path / "compiled", compile=True)
+    assert compiled == ["SAGNet", "TeamValueNet"]
+    assert s["cards"][-1]["compiled"] is True and s["iterations"] == 1
+
+
+def test_unusable_compiler_falls_back_to_eager(tmp_path, monkeypatch):
+    """A machine whose compiler fails (no Triton, no C compiler) trains eager and the summary says so."""
+    import torch._dynamo
+
+    def broken_backend(gm, example_inputs):
+        raise RuntimeError("no compiler on this machine")
+
+    original = torch.nn.Module.compile
+    monkeypatch.setattr(torch.nn.Module, "compile", lambda m, *a, **k: original(m, backend=broken_backend))
+    torch._dynamo.reset()
+    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=4, iterations=1, eval_episodes=0, mappo=SMALL)
+    lines = []
+    s = train(cfg, tmp_path / "eager", compile=True, log=lines.append)
+    assert s["cards"][-1]["compiled"] is False and s["iterations"] == 1
+    assert any("training eager" in line for line in lines)
