@@ -80,6 +80,42 @@ class ConquerRunner(OnPolicyRunner):
     def __init__(self, env, train_cfg: dict, log_dir: str | None = None, device: str = "cpu"):
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.logger.git_status_repos = []
+        self._ended = torch.zeros(3, device=self.device)  # reward sum, length sum, count of finished episodes
+        self.logger.process_env_step = self._process_env_step
+        self._log = self.logger.log
+        self.logger.log = self._log_iteration
+
+    def _process_env_step(self, rewards, dones, extras, intrinsic_rewards=None) -> None:
+        """rsl-rl's `Logger.process_env_step` without its two host syncs per step (`nonzero`, `.cpu()`): finished
+        episodes' returns and lengths are summed on the device and enter the logger's buffers once per iteration,
+        as one mean per iteration (the printed "Mean reward" is then a mean over the last 100 iterations' means)."""
+        lg = self.logger
+        if lg.writer is None:
+            return
+        if intrinsic_rewards is not None:
+            raise NotImplementedError("RND intrinsic rewards are not used by Conquer")
+        if "log" in extras:
+            lg.ep_extras.append(extras["log"])
+        lg.cur_reward_sum += rewards
+        lg.cur_episode_length += 1
+        d = (dones > 0).float()
+        self._ended += torch.stack([lg.cur_reward_sum @ d, lg.cur_episode_length @ d, d.sum()])
+        keep = 1.0 - d
+        lg.cur_reward_sum.mul_(keep)
+        lg.cur_episode_length.mul_(keep)
+
+    def _log_iteration(self, *args, **kwargs):
+        """Once per iteration (one sync): NaN actions raise, finished-episode means enter the logger's buffers."""
+        for part in getattr(self.env, "parts", [self.env]):
+            push_env = getattr(part, "env", None)  # the PushEnv under an RslPushEnv view
+            if push_env is not None:
+                push_env.raise_on_bad_actions()
+        total, length, count = self._ended.tolist()
+        if count > 0:
+            self.logger.rewbuffer.append(total / count)
+            self.logger.lenbuffer.append(length / count)
+        self._ended.zero_()
+        return self._log(*args, **kwargs)
 
     def _configure_multi_gpu(self) -> None:
         """rsl-rl's torchrun setup (NCCL, one GPU per process); on CPU the same data-parallel path over gloo, so

@@ -95,7 +95,9 @@ def make_vec_env(tasks, num_envs: int | None, device: str, seed: int):
     from conquer_sim.rsl import MultiTaskVecEnv, RslPushEnv
     from conquer_sim.tasks import get_task
 
-    envs = [PushEnv(get_task(t), num_envs=num_envs, device=device, seed=seed + 7919 * k) for k, t in enumerate(tasks)]
+    # NaN actions are counted on the device and raised once per iteration by ConquerRunner (no sync per step)
+    envs = [PushEnv(get_task(t), num_envs=num_envs, device=device, seed=seed + 7919 * k, check_actions="deferred")
+            for k, t in enumerate(tasks)]
     if len({e.embodiment.name for e in envs}) != 1:
         raise ValueError(f"tasks {list(tasks)} mix embodiments; train one embodiment per backbone")
     return (RslPushEnv(envs[0]) if len(envs) == 1 else MultiTaskVecEnv(envs)), envs

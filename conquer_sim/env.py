@@ -4,7 +4,8 @@ actions (E, n, A) -> joint targets (go2: default pose + 0.25 a, in Isaac Lab's j
 commands (point: a in [-1, 1] x `assets.POINT_MAX_SPEED`, body frame) -> decimated physics (one CUDA graph on GPU)
 -> `PushState` -> SAG tokens, the 16 reward terms, terminations, maintained success -> auto-reset of finished worlds.
 Everything stays on the env's device as torch views of Warp arrays; the only host round trip per step is the
-action check (`check_actions=True`, a NaN/inf test that must raise).
+action check (`check_actions=True`, a NaN/inf test that must raise; `"deferred"` counts bad actions on the device
+and `raise_on_bad_actions()` raises later, which is how training avoids a sync per step).
 """
 
 from __future__ import annotations
@@ -77,7 +78,8 @@ class PushEnv:
 
     def __init__(self, spec: TaskSpec | str, num_envs: int | None = None, device: str = "cpu", seed: int = 0,
                  events: ev.EventConfig | None = None, reward_cfg: rew.RewardConfig | None = None,
-                 settings: SolverSettings | None = None, use_cuda_graph: bool = True, check_actions: bool = True,
+                 settings: SolverSettings | None = None, use_cuda_graph: bool = True,
+                 check_actions: bool | str = True,
                  compile: bool | None = None):
         self.spec = get_task(spec) if isinstance(spec, str) else spec
         self.num_envs = num_envs or self.spec.default_num_envs
@@ -177,6 +179,8 @@ class PushEnv:
         """Per-control-step decay of the finished-episode statistics in `info['log']`: an exponentially weighted
         mean over recent episode ends (time constant ~100 steps), with no host sync and no empty windows."""
         self.push_timer = f(E, device=dev)
+        self.bad_action_steps = f((), dtype=torch.long, device=dev)
+        """Control steps whose actions had a NaN/inf (counted with `check_actions="deferred"`)."""
 
     # ------------------------------------------------------------------------------------------------------------
     def _uniform(self, shape, lo, hi):
@@ -276,9 +280,19 @@ class PushEnv:
             raise TypeError(f"actions must be floating point, got {actions.dtype}")
         if actions.device != self.device:
             raise ValueError(f"actions are on {actions.device}; this env runs on {self.device} (use .to(env.device))")
-        if self.check_actions and not bool(torch.isfinite(actions).all()):
+        if self.check_actions == "deferred":
+            self.bad_action_steps += ~torch.isfinite(actions).all()
+            actions = actions.nan_to_num(0.0, 0.0, 0.0)
+        elif self.check_actions and not bool(torch.isfinite(actions).all()):
             raise ValueError("actions contain NaN or inf (check the policy's outputs)")
         return actions.to(torch.float32).clamp(-ACTION_CLIP, ACTION_CLIP)
+
+    def raise_on_bad_actions(self):
+        """With `check_actions="deferred"`: raise if any step since construction had NaN/inf actions (one sync)."""
+        bad = int(self.bad_action_steps)
+        if bad:
+            raise ValueError(f"{bad} control steps received NaN or inf actions (replaced by 0 in the simulation); "
+                             "the policy diverged")
 
     def _apply_actions(self, a: torch.Tensor):
         if self.spec.embodiment == "go2":

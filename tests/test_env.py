@@ -46,6 +46,16 @@ def test_bad_actions_raise(go2_team_env):
     bad[0, 1, 3] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         env.step(bad)
+    env.check_actions = "deferred"  # training's mode: counted on the device, raised once per iteration
+    try:
+        before = int(env.bad_action_steps)
+        obs, *_ = env.step(bad)
+        assert torch.isfinite(obs["policy"]).all() and int(env.bad_action_steps) == before + 1
+        with pytest.raises(ValueError, match="NaN or inf"):
+            env.raise_on_bad_actions()
+    finally:
+        env.check_actions = True
+        env.bad_action_steps.zero_()
 
 
 def test_success_fires_after_exactly_50_steps_and_resets_on_leaving(point_env):

@@ -158,3 +158,28 @@ def test_unusable_compiler_falls_back_to_eager(tmp_path, monkeypatch):
     s = train(cfg, tmp_path / "eager", compile=True, log=lines.append)
     assert s["cards"][-1]["compiled"] is False and s["iterations"] == 1
     assert any("training eager" in line for line in lines)
+
+
+def test_sync_free_episode_statistics_match_rsl_rl(tmp_path):
+    """ConquerRunner's logger hook (no host sync per step) yields the finished episodes' mean return and length."""
+    from test_policy import SyntheticVecEnv  # noqa: E402  (tests/ is on sys.path under pytest)
+
+    from conquer_rl.mappo import ConquerRunner, train_cfg
+
+    env = SyntheticVecEnv(2, worlds=2)  # 4 rows
+    runner = ConquerRunner(env, train_cfg("go2", env.layout, "base", MappoConfig(num_steps_per_env=4)),
+                           str(tmp_path), "cpu")
+    runner.logger.init_logging_writer()
+    rewards = torch.tensor([[1.0, 2.0, 3.0, 4.0], [1.0, 1.0, 1.0, 1.0], [0.5, 0.5, 0.5, 0.5]])
+    dones = torch.tensor([[0, 1, 0, 0], [1, 0, 0, 1], [0, 0, 0, 0]])
+    for r, d in zip(rewards, dones):
+        runner.logger.process_env_step(r, d, {"log": {}})
+    # ended: row 1 after 1 step (2.0), row 0 after 2 steps (2.0), row 3 after 2 steps (5.0)
+    total, length, count = runner._ended.tolist()
+    assert (total, length, count) == (9.0, 5.0, 3.0)
+    assert runner.logger.cur_reward_sum.tolist() == [0.5, 1.5, 4.5, 0.5]
+    runner._ended.copy_(torch.tensor([9.0, 5.0, 3.0]))
+    runner.logger.log = lambda *a, **k: None  # only the buffer update is under test
+    runner._log = lambda *a, **k: None
+    runner._log_iteration()
+    assert list(runner.logger.rewbuffer) == [3.0] and list(runner.logger.lenbuffer) == [5.0 / 3.0]
