@@ -22,7 +22,7 @@ from .mdp import events as ev
 from .mdp import observations as obs_terms
 from .mdp import rewards as rew
 from .mdp import terminations as term
-from .mdp.math import quat_rotate_inverse, yaw_quat
+from .mdp.math import yaw_quat
 from .scene import Scene, SolverSettings, build_scene
 from .sim import Simulator
 from .tasks import TaskSpec, get_task
@@ -121,6 +121,10 @@ class PushEnv:
         self.coord_idx = t(s.robot_coord_start[..., None] + s.joint_coord_offsets)  # (E, n, J or 3)
         self.dof_idx = t(s.robot_dof_start[..., None] + s.joint_dof_offsets)
         self.robot_coord_start, self.object_coord_start = t(s.robot_coord_start), t(s.object_coord_start)
+        pose_coords = [0, 1, 3, 4, 5, 6] if self.spec.embodiment == "go2" else [0, 1, 2]
+        self._robot_pose_idx = self.robot_coord_start[..., None] + t(pose_coords)  # (E, n, 6 or 3) coords set at reset
+        self._object_pose_idx = self.object_coord_start[:, None] + t(range(7))  # (E, 7) free joint of the object
+        self._zero_qd = torch.zeros_like(self.joint_qd)
         self.default_q = self.joint_q.clone()  # model defaults (default pose, spawn ring)
         names = s.body_names
         body_ids = t(s.robot_body_ids)
@@ -136,6 +140,7 @@ class PushEnv:
             self._ke, self._kd, self._effort = ke[self.dof_idx], kd[self.dof_idx], eff[self.dof_idx]
             self.default_joint_pos = t(assets.GO2_DEFAULT_JOINT_POS, torch.float32)
         self.scan_grid = height_scan_grid().to(dev)
+        self._point_max_speed = t(assets.POINT_MAX_SPEED, torch.float32)
         # spawn layout in the object frame (object yaw 0), rotated at each reset
         self.spawn_local = t(s.spawn_poses, torch.float32)  # (n, 3) x, y, yaw
         self.object_z0 = self.spec.object.size[2] / 2 + (self.spec.terrain.noise_range[1] if self.spec.terrain.kind == "rough" else 0.0) + 0.002
@@ -197,21 +202,14 @@ class PushEnv:
         ry = s * lx + c * ly + self._uniform((E, n), -jx, jx)
         ryaw = lyaw + psi[:, None] + self._uniform((E, n), -jyaw, jyaw)
         q = self.default_q.clone()
-        qd = torch.zeros_like(self.joint_qd)
-        rc = self.robot_coord_start
-        if self.spec.embodiment == "go2":
-            q[rc + 0], q[rc + 1] = rx, ry
-            quat = yaw_quat(ryaw)
-            for k in range(4):
-                q[rc + 3 + k] = quat[..., k]
-        else:
-            q[rc + 0], q[rc + 1], q[rc + 2] = rx, ry, ryaw
-        oc = self.object_coord_start
-        oq = yaw_quat(psi)
-        q[oc + 0], q[oc + 1], q[oc + 2] = 0.0, 0.0, self.object_z0
-        for k in range(4):
-            q[oc + 3 + k] = oq[:, k]
-        self.sim.reset_worlds(mask, joint_q=q, joint_qd=qd)
+        if self.spec.embodiment == "go2":  # free joint: x, y (z from the default), quaternion
+            robot_pose = torch.cat([rx[..., None], ry[..., None], yaw_quat(ryaw)], dim=-1)
+        else:  # planar joint: x, y, yaw
+            robot_pose = torch.stack([rx, ry, ryaw], dim=-1)
+        q[self._robot_pose_idx] = robot_pose
+        zero = torch.zeros_like(psi)
+        q[self._object_pose_idx] = torch.cat([torch.stack([zero, zero, zero + self.object_z0], -1), yaw_quat(psi)], -1)
+        self.sim.reset_worlds(mask, joint_q=q, joint_qd=self._zero_qd)
         # target: ring of radius r around the object (1 robot) or x, y in [-h, h] (teams)
         tgt = self.spec.target
         if tgt.kind == "ring":
@@ -298,7 +296,7 @@ class PushEnv:
         if self.spec.embodiment == "go2":
             self.target_q[self.coord_idx] = self.default_joint_pos + ACTION_SCALE * a
         else:
-            cmd = a.clamp(-1.0, 1.0) * torch.tensor(assets.POINT_MAX_SPEED, device=self.device)
+            cmd = a.clamp(-1.0, 1.0) * self._point_max_speed
             yaw = self.joint_q[self.coord_idx[..., 2]]
             c, s = torch.cos(yaw), torch.sin(yaw)
             world = torch.stack([c * cmd[..., 0] - s * cmd[..., 1], s * cmd[..., 0] + c * cmd[..., 1], cmd[..., 2]], -1)
@@ -326,7 +324,8 @@ class PushEnv:
         else:
             illegal = st.base_pos.new_zeros(E, n, 0)
             contact = self.feet_contact
-        g_z = quat_rotate_inverse(st.base_quat, torch.tensor([0.0, 0.0, -1.0], device=self.device).expand_as(st.base_pos))[..., 2]
+        qx, qy = st.base_quat[..., 0], st.base_quat[..., 1]
+        g_z = 2.0 * (qx * qx + qy * qy) - 1.0  # z of the projected gravity (-1 upright), closed form of R^T (0, 0, -1)
         fall = term.fallen(illegal, g_z) & ~success
         time_out = (self.episode_step >= self.max_episode_steps) & ~success & ~fall
         nonfinite = self.sim.nonfinite_worlds()
