@@ -96,12 +96,12 @@ class PushEnv:
         self.sim = Simulator(self.scene, use_cuda_graph=use_cuda_graph, external_wrenches=False)
         self.device = self.sim.view(self.sim.state_0.body_q).device
         self._closed = False
-        compile = self.device.type == "cuda" if compile is None else compile
-        self._tokens = fused(obs_terms.tokens, compile)
-        self._reward_terms = fused(rew.step_terms, compile)
-        """Observation and reward terms: ~1000 small torch ops per step, fused by `torch.compile` on CUDA (the
-        eager ops are launch-bound there); eager on CPU, where kernel fusion buys little and compiling costs."""
         self._init_buffers(seed)
+        compile = self.device.type == "cuda" if compile is None else compile
+        self._evaluate_step = fused(self._evaluate, compile)
+        self._observe_all = fused(self._observe, compile)
+        """The post-physics work (~750 small torch ops per step in eager mode) as two `torch.compile` units on CUDA,
+        where eager ops are launch-bound; eager on CPU, where kernel fusion buys little and compiling costs."""
         ev.apply_startup(self)
         self.reset()
 
@@ -140,6 +140,7 @@ class PushEnv:
             self._ke, self._kd, self._effort = ke[self.dof_idx], kd[self.dof_idx], eff[self.dof_idx]
             self.default_joint_pos = t(assets.GO2_DEFAULT_JOINT_POS, torch.float32)
         self.scan_grid = height_scan_grid().to(dev)
+        self.scene.height_at(self.scan_grid)  # loads a rough terrain's height grid onto the device once
         self._point_max_speed = t(assets.POINT_MAX_SPEED, torch.float32)
         # spawn layout in the object frame (object yaw 0), rotated at each reset
         self.spawn_local = t(s.spawn_poses, torch.float32)  # (n, 3) x, y, yaw
@@ -235,7 +236,7 @@ class PushEnv:
     def reset(self) -> dict:
         """Reset every world and return the observations."""
         self._reset_worlds(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
-        return self._observe(self._gather())
+        return self._observe_all()
 
     # ------------------------------------------------------------------------------------------------------------
     def _gather(self) -> obs_terms.PushState:
@@ -260,9 +261,6 @@ class PushEnv:
             target_pos=self.target_pos, in_tolerance=dist <= self.spec.success.tolerance, object_mass=self.object_mass,
             half_extents=self.half_extents, face_normals=self.face_normals, face_offsets=self.face_offsets,
             height_scan=self.scene.height_at(pts))
-
-    def _observe(self, st: obs_terms.PushState) -> dict:
-        return self._tokens(st, self.embodiment)
 
     # ------------------------------------------------------------------------------------------------------------
     def _validate(self, actions) -> torch.Tensor:
@@ -309,6 +307,15 @@ class PushEnv:
         self._apply_actions(a)
         ev.apply_interval(self)
         self.sim.step()
+        reward, terminated, time_out, info = self._evaluate_step()
+        # auto-reset, then one observation of every world: reset worlds show their new episode (rsl-rl / Isaac Lab
+        # convention; rsl-rl bootstraps time-outs from the values it already has, so no terminal observation is kept)
+        self._reset_worlds(info["episode_done"])
+        return self._observe_all(), reward, terminated, time_out, info
+
+    def _evaluate(self):
+        """After the physics step: success rule, terminations, the 16 reward terms and the episode bookkeeping.
+        Pure torch over the env's buffers (compiled on CUDA as one unit)."""
         self.contact_stale.zero_()
         self.episode_step += 1
         st = self._gather()
@@ -352,7 +359,7 @@ class PushEnv:
             progress=progress, success_event=success, fall_event=fall, progress_enabled=self.progress_enabled.clone(),
             remaining_steps=(self.max_episode_steps - self.episode_step).clamp(min=0),
             coverage_radius=self.coverage_radius, dt=self.dt)
-        terms = self._reward_terms(inputs, self.reward_cfg, self.dt)
+        terms = rew.step_terms(inputs, self.reward_cfg, self.dt)
         stacked = torch.stack([terms[k] for k in self.term_names], dim=0)  # (K, E, n)
         reward = stacked.sum(dim=0)  # (E, n)
         team_terms = stacked.mean(dim=2)  # (K, E)
@@ -366,13 +373,11 @@ class PushEnv:
         info = self._episode_bookkeeping(done, success, fall, time_out, nonfinite)
         info["time_outs"] = time_out
         info["reward_terms"] = dict(zip(self.term_names, team_terms.unbind(0)))
-        # auto-reset, then one observation of every world: reset worlds show their new episode (rsl-rl / Isaac Lab
-        # convention; rsl-rl bootstraps time-outs from the values it already has, so no terminal observation is kept)
-        self._reset_worlds(done)
-        obs = self._observe(self._gather())
-        for k in obs:
-            obs[k] = obs[k].nan_to_num(0.0, 0.0, 0.0)  # a broken world's observation never reaches a learner
-        return obs, reward, terminated, time_out, info
+        return reward, terminated, time_out, info
+
+    def _observe(self) -> dict:
+        """The observation groups of every world, NaN-free (a broken world's observation never reaches a learner)."""
+        return {k: v.nan_to_num(0.0, 0.0, 0.0) for k, v in obs_terms.tokens(self._gather(), self.embodiment).items()}
 
     def _episode_bookkeeping(self, done, success, fall, time_out, broken) -> dict:
         d = done.float()
@@ -392,7 +397,7 @@ class PushEnv:
         log["Metrics/episode_return"] = named["return"]
         log["Metrics/nan_resets"] = self.nan_resets.float()
         return {"log": log, "episode_done": done, "episode_success": success & done,
-                "episode_length": self.episode_step.clone(), "nan_resets": self.nan_resets}
+                "episode_length": self.episode_step.clone(), "nan_resets": self.nan_resets.clone()}
 
     def close(self):
         self._closed = True

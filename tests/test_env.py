@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from conquer_sim.env import PushEnv
+from conquer_sim.mdp import rewards as rew
 from conquer_sim.rsl import RslPushEnv
 
 
@@ -188,29 +189,28 @@ def test_first_observation_of_an_episode_carries_no_stale_contact(point_env):
     assert torch.isfinite(obs["self"]).all()
 
 
-def test_compiled_terms_match_eager():
-    """`torch.compile` of the observation and reward terms (the CUDA default) traces each whole and changes nothing:
-    checked with the eager backend, which runs Dynamo's graph capture without code generation."""
+@pytest.mark.parametrize("task", ["2d-cuboid-flat-point-mini", "1d-cube-rough-point-mini", "2d-cuboid-flat"])
+def test_compiled_step_matches_eager(task):
+    """`torch.compile` of the post-physics work (the CUDA default) captures each unit whole, with no graph break,
+    and changes nothing over steps with resets. The eager backend runs Dynamo's capture without code generation
+    (fast on 2 cores); the generated kernels are compared on the GPU by `benchmarks/env_throughput.py`."""
     import torch._dynamo
 
-    from conquer_sim.env import fused
-    from conquer_sim.mdp import observations as obs_terms
-    from conquer_sim.mdp import rewards as rew
-
     torch._dynamo.reset()
-    env = PushEnv("2d-cuboid-flat-point-mini", num_envs=4, seed=3)
-    captured = {}
-    original = env._reward_terms
-    env._reward_terms = lambda *args: captured.setdefault("args", args) and original(*args)
+    envs = [PushEnv(task, num_envs=3, seed=3, compile=False) for _ in range(2)]
+    for e in envs:
+        e.max_episode_steps = 4  # time-outs, so resets happen between the compared steps
+    twin = envs[1]
+    twin._evaluate_step = torch.compile(twin._evaluate, backend="eager", fullgraph=True)
+    twin._observe_all = torch.compile(twin._observe, backend="eager", fullgraph=True)
     g = torch.Generator().manual_seed(0)
-    for _ in range(5):
-        env.step(torch.rand(env.num_envs, env.num_robots, env.action_dim, generator=g) * 2 - 1)
-    st = env._gather()
-    eager = obs_terms.tokens(st, env.embodiment)
-    for k, v in torch.compile(obs_terms.tokens, backend="eager", fullgraph=True)(st, env.embodiment).items():
-        assert torch.equal(v, eager[k]), k
-    eager = rew.step_terms(*captured["args"])
-    for k, v in torch.compile(rew.step_terms, backend="eager", fullgraph=True)(*captured["args"]).items():
-        assert torch.equal(v, eager[k]), k
-    assert set(eager) == set(env.term_names) == set(rew.WEIGHTS)
-    assert fused(obs_terms.tokens, False) is obs_terms.tokens
+    for k in range(9):
+        a = torch.rand(3, envs[0].num_robots, envs[0].action_dim, generator=g) * 2 - 1
+        (obs0, r0, te0, tr0, info0), (obs1, r1, te1, tr1, info1) = envs[0].step(a), twin.step(a)
+        for key in obs0:
+            assert torch.equal(obs0[key], obs1[key]), (k, key)
+        assert torch.equal(r0, r1) and torch.equal(te0, te1) and torch.equal(tr0, tr1), k
+        for key in info0["log"]:
+            assert torch.equal(info0["log"][key], info1["log"][key]), (k, key)
+    assert int(envs[0].episodes_done) == int(twin.episodes_done) >= 6
+    assert set(envs[0].term_names) == set(rew.WEIGHTS)
