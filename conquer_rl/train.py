@@ -314,7 +314,8 @@ def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: boo
     # A fresh env per evaluation keeps every evaluation independent of what ran before (R_Ti = R_ii must hold
     # exactly). A reused env drifted until stop 2 found the cause: the first observation after a reset carried the
     # previous episode's contacts (fixed in PushEnv: `contact_stale`).
-    env = PushEnv(task, num_envs=episodes, device=device, seed=seed)
+    # eager: an evaluation is one episode long, so compiling its env (per new shape) would cost more than it saves
+    env = PushEnv(task, num_envs=episodes, device=device, seed=seed, compile=False)
     E, n = env.num_envs, env.num_robots
     obs = env.reset()
     finished = torch.zeros(E, dtype=torch.bool, device=env.device)

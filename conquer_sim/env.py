@@ -35,11 +35,19 @@ SPAWN_JITTER = (0.05, 0.1)
 """Reset noise of robot starts: m in x/y, rad in yaw (on top of the ring layout, rotated with the object's yaw)."""
 
 
+RECOMPILE_LIMIT = 64
+"""Specialisations Dynamo keeps per compiled function before falling back to eager (torch's default is 8)."""
+
+
 def fused(fn, compile: bool):
     """`fn` compiled with `torch.compile` (static shapes) when `compile`, falling back to eager with a warning if
     the compiler is unusable on this machine (e.g. no Triton or C compiler); `fn` itself otherwise."""
     if not compile:
         return fn
+    import torch._dynamo
+
+    # every task (team size, env count) is one more specialisation of the same code; a stream trains 15+ tasks
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, RECOMPILE_LIMIT)
     compiled = torch.compile(fn, dynamic=False)
     state = {"fn": compiled}
 
