@@ -81,6 +81,7 @@ class ConquerRunner(OnPolicyRunner):
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.logger.git_status_repos = []
         self._ended = torch.zeros(3, device=self.device)  # reward sum, length sum, count of finished episodes
+        self._rsl_process_env_step = self.logger.process_env_step
         self.logger.process_env_step = self._process_env_step
         self._log = self.logger.log
         self.logger.log = self._log_iteration
@@ -88,12 +89,13 @@ class ConquerRunner(OnPolicyRunner):
     def _process_env_step(self, rewards, dones, extras, intrinsic_rewards=None) -> None:
         """rsl-rl's `Logger.process_env_step` without its two host syncs per step (`nonzero`, `.cpu()`): finished
         episodes' returns and lengths are summed on the device and enter the logger's buffers once per iteration,
-        as one mean per iteration (the printed "Mean reward" is then a mean over the last 100 iterations' means)."""
+        as one mean per iteration (the printed "Mean reward" is then a mean over the last 100 iterations' means).
+        With RND intrinsic rewards (not configured by Conquer) rsl-rl's own bookkeeping runs, syncs included."""
         lg = self.logger
         if lg.writer is None:
             return
         if intrinsic_rewards is not None:
-            raise NotImplementedError("RND intrinsic rewards are not used by Conquer")
+            return self._rsl_process_env_step(rewards, dones, extras, intrinsic_rewards)
         if "log" in extras:
             lg.ep_extras.append(extras["log"])
         lg.cur_reward_sum += rewards

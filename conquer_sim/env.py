@@ -367,7 +367,7 @@ class PushEnv:
             progress=progress, success_event=success, fall_event=fall, progress_enabled=self.progress_enabled.clone(),
             remaining_steps=(self.max_episode_steps - self.episode_step).clamp(min=0),
             coverage_radius=self.coverage_radius, dt=self.dt)
-        terms = rew.step_terms(inputs, self.reward_cfg, self.dt)
+        terms = rew.weighted(rew.compute_terms(inputs, self.reward_cfg), self.reward_cfg, self.dt)
         stacked = torch.stack([terms[k] for k in self.term_names], dim=0)  # (K, E, n)
         reward = stacked.sum(dim=0)  # (E, n)
         team_terms = stacked.mean(dim=2)  # (K, E)

@@ -76,6 +76,11 @@ class Simulator:
         when the simulator was made with `external_wrenches=True` (events write it through `view`)."""
         self.graph = None
         self._use_graph = use_cuda_graph and wp.get_device(self.device).is_cuda
+        # torch views of the buffers read every step, made once (`wp.to_torch` is host work `torch.compile` cannot
+        # trace); state A stays `state_0` after every control step, so these views stay valid
+        self._body_q_t, self._body_qd_t = self.view(self.state_0.body_q), self.view(self.state_0.body_qd)
+        self._object_force_t = self.view(self.object_contact.force_matrix)  # (E, n*B, 3)
+        self._terrain_force_t = self.view(self.terrain_contact.force_matrix)  # (E*n*B, 1, 3)
 
     # ---------------------------------------------------------------------------------------------------------
     def _physics_step(self):
@@ -145,27 +150,17 @@ class Simulator:
                                                        dtype=torch.long)
         return world_mask[self._articulation_world]
 
-    def _views(self) -> dict:
-        """Torch views of the persistent Warp buffers read every step (made once: `wp.to_torch` is host work that
-        `torch.compile` cannot trace)."""
-        if not hasattr(self, "_view_cache"):
-            self._view_cache = {"body_q": self.view(self.state_0.body_q), "body_qd": self.view(self.state_0.body_qd),
-                                "object_force": self.view(self.object_contact.force_matrix),
-                                "terrain_force": self.view(self.terrain_contact.force_matrix)}
-        return self._view_cache
-
     def nonfinite_worlds(self) -> torch.Tensor:
         """(E,) bool: worlds whose body poses or velocities are not finite."""
-        v = self._views()
-        bq, bqd = v["body_q"].view(self.num_envs, -1), v["body_qd"].view(self.num_envs, -1)
+        bq, bqd = self._body_q_t.view(self.num_envs, -1), self._body_qd_t.view(self.num_envs, -1)
         return ~(torch.isfinite(bq).all(dim=1) & torch.isfinite(bqd).all(dim=1))
 
     def robot_object_forces(self) -> torch.Tensor:
         """(E, n, 3) world-frame contact force (N) on the object from robot i's bodies, as sensed on the object."""
         s = self.scene
-        return self._views()["object_force"].view(s.num_envs, s.num_robots, -1, 3).sum(dim=2)  # from (E, n*B, 3)
+        return self._object_force_t.view(s.num_envs, s.num_robots, -1, 3).sum(dim=2)
 
     def terrain_forces(self) -> torch.Tensor:
         """(E, n, B, 3) world-frame terrain contact force (N) on each robot body."""
         s = self.scene
-        return self._views()["terrain_force"].view(s.num_envs, s.num_robots, -1, 3)  # from (E*n*B, 1, 3)
+        return self._terrain_force_t.view(s.num_envs, s.num_robots, -1, 3)

@@ -121,8 +121,3 @@ def compute_terms(r: RewardInputs, cfg: RewardConfig) -> dict[str, torch.Tensor]
 def weighted(terms: dict[str, torch.Tensor], cfg: RewardConfig, dt: float) -> dict[str, torch.Tensor]:
     """weight x dt x raw for every term with a nonzero weight."""
     return {k: v * (cfg.weights[k] * dt) for k, v in terms.items() if cfg.weights.get(k, 0.0) != 0.0}
-
-
-def step_terms(r: RewardInputs, cfg: RewardConfig, dt: float) -> dict[str, torch.Tensor]:
-    """The weighted terms (E, n) of one control step: `weighted(compute_terms(...))`."""
-    return weighted(compute_terms(r, cfg), cfg, dt)
