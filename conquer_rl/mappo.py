@@ -12,6 +12,7 @@ import os
 from dataclasses import dataclass
 
 import torch
+from rsl_rl.algorithms import PPO
 from rsl_rl.runners import OnPolicyRunner
 
 from .modules.critic import TeamCritic
@@ -64,12 +65,98 @@ def train_cfg(embodiment: str, layout: dict, mode: str, cfg: MappoConfig = Mappo
                   "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std,
                                        "std_type": "scalar"}},
         "critic": {"class_name": TeamCritic, "embodiment": embodiment, "robot_slots": layout["robot_slots"]},
-        "algorithm": {"class_name": "PPO", "num_learning_epochs": cfg.num_learning_epochs,
+        "algorithm": {"class_name": ConquerPPO, "num_learning_epochs": cfg.num_learning_epochs,
                       "num_mini_batches": cfg.num_mini_batches, "clip_param": cfg.clip_param, "gamma": cfg.gamma,
                       "lam": cfg.lam, "value_loss_coef": cfg.value_loss_coef, "entropy_coef": cfg.entropy_coef,
                       "learning_rate": cfg.learning_rate, "max_grad_norm": cfg.max_grad_norm,
                       "schedule": cfg.schedule, "desired_kl": cfg.desired_kl},
     }
+
+
+class ConquerPPO(PPO):
+    """rsl-rl's PPO update with one host sync per update instead of four per minibatch.
+
+    rsl-rl reads each minibatch's KL on the host to adapt the learning rate (`kl_mean > ...`) and each loss with
+    `.item()`; on a GPU every such read drains the launch queue. Here the learning rate is a device tensor shared
+    by a fused Adam (one kernel per step instead of a foreach chain), the adaptive rule is evaluated with
+    `torch.where`, and the losses are summed on the device and read once. The math is rsl-rl's (same loss, clipping,
+    KL rule and bounds; with several GPUs every rank applies the rule to the same all-reduced KL, so no broadcast is
+    needed). RND, symmetry and recurrent models, which Conquer does not configure, run rsl-rl's own update."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        params = [p for group in self.optimizer.param_groups for p in group["params"]]
+        self._lr = torch.tensor(float(self.learning_rate), device=self.device)
+        self.optimizer = torch.optim.Adam(params, lr=self._lr, fused=True)
+
+    def update(self) -> dict[str, float]:
+        if self.rnd or self.symmetry or self.actor.is_recurrent or self.critic.is_recurrent:
+            return super().update()
+        sums = torch.zeros(3, device=self.device)  # value loss, surrogate loss, entropy
+        for batch in self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs):
+            if self.normalize_advantage_per_mini_batch:
+                with torch.no_grad():
+                    batch.advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
+            with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision,
+                                    dtype=torch.bfloat16):
+                self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
+                           stochastic_output=True)
+                log_prob = self.actor.get_output_log_prob(batch.actions)
+                values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+                entropy = self.actor.output_entropy
+                if self.desired_kl is not None and self.schedule == "adaptive":
+                    self._adapt_learning_rate(batch.old_distribution_params, self.actor.output_distribution_params)
+                advantages = torch.squeeze(batch.advantages)
+                ratio = torch.exp(log_prob - torch.squeeze(batch.old_actions_log_prob))
+                surrogate_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(
+                    ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)).mean()
+                if self.use_clipped_value_loss:
+                    clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
+                    value_loss = torch.max((values - batch.returns).pow(2), (clipped - batch.returns).pow(2)).mean()
+                else:
+                    value_loss = (batch.returns - values).pow(2).mean()
+                loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy.mean()
+            self.optimizer.zero_grad()
+            loss.backward()
+            if self.is_multi_gpu:
+                self.reduce_parameters()
+            torch.nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
+            self.optimizer.step()
+            sums += torch.stack([value_loss, surrogate_loss, entropy.mean()]).detach()
+        obs = self.storage.observations.flatten(0, 1)
+        self.actor.update_normalization(obs)
+        self.critic.update_normalization(obs)
+        updates = self.num_learning_epochs * self.num_mini_batches
+        *means, self.learning_rate = torch.cat([sums / updates, self._lr.reshape(1)]).tolist()  # the one sync
+        self.storage.clear()
+        return dict(zip(("value", "surrogate", "entropy"), means))
+
+    @torch.no_grad()
+    def _adapt_learning_rate(self, old_params, new_params) -> None:
+        """rsl-rl's adaptive schedule on the device: lr / 1.5 (>= 1e-5) if KL > 2 kl*, lr * 1.5 (<= 1e-2) if
+        0 < KL < kl* / 2."""
+        kl = self.actor.get_kl_divergence(old_params, new_params).mean()
+        if self.is_multi_gpu:
+            torch.distributed.all_reduce(kl, op=torch.distributed.ReduceOp.SUM)
+            kl /= self.gpu_world_size
+        lr = self._lr
+        lr.copy_(torch.where(kl > self.desired_kl * 2.0, torch.clamp(lr / 1.5, min=1e-5),
+                             torch.where((kl < self.desired_kl / 2.0) & (kl > 0.0), torch.clamp(lr * 1.5, max=1e-2),
+                                         lr)))
+
+    def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
+        """rsl-rl's load, then the loaded optimizer groups are pointed back at the device learning rate and the
+        fused kernel (a checkpoint stores a float lr and, from rsl-rl's own PPO, non-fused Adam settings)."""
+        loaded = super().load(loaded_dict, load_cfg, strict)
+        self._lr.fill_(float(self.optimizer.param_groups[0]["lr"]))
+        for group in self.optimizer.param_groups:
+            group.update(lr=self._lr, fused=True, foreach=None, capturable=False)
+        for state in self.optimizer.state.values():
+            if "step" in state:
+                state["step"] = state["step"].to(self._lr.device, torch.float32)
+        self.learning_rate = float(self._lr)
+        return loaded
 
 
 class ConquerRunner(OnPolicyRunner):

@@ -183,3 +183,67 @@ def test_sync_free_episode_statistics_match_rsl_rl(tmp_path):
     runner._log = lambda *a, **k: None
     runner._log_iteration()
     assert list(runner.logger.rewbuffer) == [3.0] and list(runner.logger.lenbuffer) == [5.0 / 3.0]
+
+
+def _rollout(runner) -> None:
+    """One rsl-rl collection into the algorithm's storage (the first half of `OnPolicyRunner.learn`)."""
+    obs = runner.env.get_observations()
+    runner.alg.train_mode()
+    with torch.inference_mode():
+        for _ in range(runner.cfg["num_steps_per_env"]):
+            obs, rew, dones, extras = runner.env.step(runner.alg.act(obs))
+            runner.alg.process_env_step(obs, rew, dones, extras)
+        runner.alg.compute_returns(obs)
+
+
+def test_sync_free_ppo_update_matches_rsl_rl(tmp_path):
+    """ConquerPPO (device learning rate, fused Adam, one host read) takes the same steps as rsl-rl's PPO on the
+    same rollout, adaptive learning rate included; rsl-rl checkpoints load into it and keep training."""
+    import copy
+
+    from test_policy import SyntheticVecEnv  # noqa: E402
+
+    from conquer_rl.mappo import ConquerPPO, ConquerRunner, train_cfg
+
+    runners = {}
+    for name in ("rsl", "conquer"):
+        cfg = train_cfg("go2", SyntheticVecEnv(2).layout, "base", MappoConfig(num_steps_per_env=8, save_interval=1))
+        if name == "rsl":
+            cfg["algorithm"]["class_name"] = "PPO"
+        torch.manual_seed(0)
+        runners[name] = ConquerRunner(SyntheticVecEnv(2), cfg, str(tmp_path / name), "cpu")
+    ref, ours = runners["rsl"].alg, runners["conquer"].alg
+    assert isinstance(ours, ConquerPPO) and not isinstance(ref, ConquerPPO)
+    assert all(torch.equal(a, b) for a, b in zip(ref.actor.state_dict().values(), ours.actor.state_dict().values()))
+    torch.manual_seed(1)
+    _rollout(runners["rsl"])
+    ours.storage = copy.deepcopy(ref.storage)
+    losses = {}
+    for name, alg in (("rsl", ref), ("conquer", ours)):
+        torch.manual_seed(2)  # same minibatch permutation
+        losses[name] = alg.update()
+    assert ref.learning_rate != 3e-4, "the adaptive schedule should have moved the learning rate"
+    assert ours.learning_rate == pytest.approx(ref.learning_rate, rel=1e-5)
+    for k in ("value", "surrogate", "entropy"):
+        assert losses["conquer"][k] == pytest.approx(losses["rsl"][k], rel=1e-4, abs=1e-6)
+    # key biases have a zero gradient in exact math (softmax is shift-invariant), so Adam turns float noise into
+    # steps of up to lr there, which differ between two summation orders: they are left out of the comparison
+    key_bias = {"actor": ["mlp.backbone.attn_k.base.bias"], "critic": []}
+    for net in ("actor", "critic"):
+        a, b = getattr(ref, net).state_dict(), getattr(ours, net).state_dict()
+        if net == "critic":  # nn.MultiheadAttention packs [q; k; v] biases
+            e = a["mlp.attn.in_proj_bias"].numel() // 3
+            for d in (a, b):
+                d["mlp.attn.in_proj_bias"] = torch.cat([d["mlp.attn.in_proj_bias"][:e], d["mlp.attn.in_proj_bias"][2 * e:]])
+        bad = {k: float((a[k] - b[k]).abs().max()) for k in a
+               if k not in key_bias[net] and not torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6)}
+        assert not bad, (net, bad)
+
+    # an rsl-rl checkpoint (float lr, non-fused Adam state) resumes under ConquerPPO
+    runners["rsl"].save(str(tmp_path / "rsl.pt"))
+    runners["conquer"].load(str(tmp_path / "rsl.pt"))
+    assert ours.optimizer.param_groups[0]["lr"] is ours._lr and ours.optimizer.param_groups[0]["fused"]
+    assert float(ours._lr) == pytest.approx(ref.learning_rate, rel=1e-6)
+    before = {k: v.clone() for k, v in ours.actor.state_dict().items()}
+    runners["conquer"].learn(1)
+    assert any(not torch.equal(before[k], v) for k, v in ours.actor.state_dict().items())
