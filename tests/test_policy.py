@@ -70,6 +70,27 @@ def test_one_backbone_runs_every_team_size_and_padding_never_changes_the_math():
     assert not torch.allclose(base.mlp(x), base.mlp(y))
 
 
+def test_one_query_attention_matches_torch_attention():
+    """The actor's and critic's hand-written attention (broadcast sums, cheap for a few keys) equals torch's
+    scaled-dot-product attention and nn.MultiheadAttention, masks included."""
+    from conquer_rl.modules.critic import TeamValueNet
+    from conquer_rl.modules.sag import attend_one_query
+
+    g = torch.Generator().manual_seed(0)
+    B, T, H, dh = 7, 4, 4, 16
+    q, k, v = (torch.randn(B, *shape, generator=g) for shape in ((H, dh), (T, H, dh), (T, H, dh)))
+    present = torch.rand(B, T, generator=g) > 0.4
+    present[:, -1] = True  # the goal/object token is always present
+    ref = torch.nn.functional.scaled_dot_product_attention(
+        q.unsqueeze(2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=present[:, None, None, :])
+    assert torch.allclose(attend_one_query(q, k, v, present, dh ** -0.5), ref.reshape(B, H * dh), atol=1e-6)
+
+    net = TeamValueNet(10, 6)
+    query, context = torch.randn(B, 64, generator=g), torch.randn(B, T, 64, generator=g)
+    ref, _ = net.attn(query.unsqueeze(1), context, context, key_padding_mask=~present, need_weights=False)
+    assert torch.allclose(net.attend(query, context, present), ref.squeeze(1), atol=1e-6)
+
+
 def test_wrong_width_names_the_layout():
     a = actor_for(compact_obs(2))
     with pytest.raises(ValueError, match="does not fit the SAG layout"):

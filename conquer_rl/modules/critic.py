@@ -8,14 +8,17 @@ attention output and the query feed an MLP [256, 128, 64] -> 1. One set of weigh
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from rsl_rl.models import MLPModel
 from rsl_rl.modules import EmpiricalNormalization
 
 from conquer_sim.embodiment import EMBODIMENTS, TEAM_OBJECT_DIM, team_robot_dim
 
-from .sag import DECODER_DIMS, EMBED_DIM, NUM_HEADS
+from .sag import DECODER_DIMS, EMBED_DIM, NUM_HEADS, attend_one_query
 
 
 class TeamValueNet(nn.Module):
@@ -58,8 +61,21 @@ class TeamValueNet(nn.Module):
         query = (one_hot.unsqueeze(-1) * tokens).sum(1, keepdim=True)
         context = torch.cat([tokens, self.enc_object(self.norm_object(obj)).unsqueeze(1)], dim=1)
         absent = torch.cat([~mask, torch.zeros(B, 1, dtype=torch.bool, device=x.device)], dim=1)
-        u, _ = self.attn(query, context, context, key_padding_mask=absent, need_weights=False)
-        return self.mlp(torch.cat([query, u], dim=-1).squeeze(1))
+        u = self.attend(query.squeeze(1), context, ~absent)
+        return self.mlp(torch.cat([query.squeeze(1), u], dim=-1))
+
+    def attend(self, query: torch.Tensor, context: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+        """`self.attn`'s math (packed q/k/v projections, 1/sqrt(dh) scaling, masked softmax, output projection)
+        through `attend_one_query`; the parameters keep `nn.MultiheadAttention`'s layout, so checkpoints and
+        artifacts load unchanged. query (B, E), context (B, T, E), present (B, T) -> (B, E)."""
+        E, H = EMBED_DIM, NUM_HEADS
+        w, b = self.attn.in_proj_weight, self.attn.in_proj_bias
+        B, T, _ = context.shape
+        q = F.linear(query, w[:E], b[:E]).reshape(B, H, E // H)
+        k = F.linear(context, w[E:2 * E], b[E:2 * E]).reshape(B, T, H, E // H)
+        v = F.linear(context, w[2 * E:], b[2 * E:]).reshape(B, T, H, E // H)
+        u = attend_one_query(q, k, v, present, 1.0 / math.sqrt(E // H))
+        return self.attn.out_proj(u)
 
     def update_normalization(self, x: torch.Tensor) -> None:
         robots, obj, _, mask = self.split(x)

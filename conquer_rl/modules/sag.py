@@ -41,6 +41,18 @@ full: everything (backbone, LoRA, LocHead, std); head: LocHead + std only (LoRA 
 modes but base."""
 
 
+def attend_one_query(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, present: torch.Tensor,
+                     scale: float) -> torch.Tensor:
+    """Multi-head attention of one query per row over T keys: q (B, H, dh), k and v (B, T, H, dh), present (B, T)
+    bool -> (B, H * dh). Written as broadcast products and sums: with T <= 5 keys, batched matmuls and fused
+    attention kernels (tiled for long sequences) cost ~10x more on a GPU at training batch sizes (measured:
+    benchmarks/results/learn_profile_h100_r3.txt)."""
+    scores = (q.unsqueeze(1) * k).sum(-1) * scale  # (B, T, H)
+    scores = scores.masked_fill(~present.unsqueeze(-1), float("-inf"))
+    weights = torch.softmax(scores, dim=1)
+    return (weights.unsqueeze(-1) * v).sum(1).flatten(1)
+
+
 class SAGBackbone(nn.Module):
     """theta: token normalisers, per-type projections, self-query attention and the decoder; maps a flat robot
     observation (B, D) to h (B, 64)."""
@@ -102,12 +114,10 @@ class SAGBackbone(nn.Module):
         context = torch.cat([a, g], dim=1)
         present = torch.cat([mask, torch.ones(B, 1, dtype=torch.bool, device=x.device)], dim=1)
         H, dh = self.num_heads, self.head_dim
-        q = self.attn_q(s).reshape(B, H, 1, dh)
-        k = self.attn_k(context).reshape(B, K + 1, H, dh).transpose(1, 2)
-        v = self.attn_v(context).reshape(B, K + 1, H, dh).transpose(1, 2)
-        scores = (q @ k.transpose(-1, -2)) * self.score_scale
-        scores = scores.masked_fill(~present[:, None, None, :], float("-inf"))
-        u = self.attn_o((torch.softmax(scores, dim=-1) @ v).reshape(B, self.embed_dim))
+        q = self.attn_q(s).reshape(B, H, dh)
+        k = self.attn_k(context).reshape(B, K + 1, H, dh)
+        v = self.attn_v(context).reshape(B, K + 1, H, dh)
+        u = self.attn_o(attend_one_query(q, k, v, present, self.score_scale))
         return self.decoder(torch.cat([s, u], dim=-1))
 
     def update_normalization(self, x: torch.Tensor) -> None:
