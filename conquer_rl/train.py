@@ -261,8 +261,18 @@ def _time_iterations(runner: ConquerRunner, timing: dict) -> None:
 
 
 def _finish_summary(summary: dict, wall_s: float) -> None:
-    """Derived fields: wall time (s, all calls, evaluations included), throughput, SR curve, final SR."""
+    """Derived fields: wall time (s, all calls, evaluations included), throughput, SR curve, final SR, and `card`
+    naming every card the run used with its iterations (a resumed run may move between cards)."""
     summary["wall_s"] = wall_s
+    spans: list[list] = []  # [card, first iteration]
+    for entry in summary.get("cards", []):
+        if not spans or spans[-1][0] != entry["card"]:
+            spans.append([entry["card"], entry["from_iteration"]])
+    if len(spans) > 1:
+        ends = [start - 1 for _, start in spans[1:]] + [summary["iterations"]]
+        summary["card"] = ", ".join(f"{c} (iterations {a}-{b})" for (c, a), b in zip(spans, ends))
+    elif spans:
+        summary["card"] = spans[0][0]
     t = summary["train_s"]
     summary["env_steps_per_s"] = summary["env_steps"] / t if t else 0.0
     busy = summary["collect_s"] + summary["learn_s"]

@@ -247,3 +247,16 @@ def test_sync_free_ppo_update_matches_rsl_rl(tmp_path):
     before = {k: v.clone() for k, v in ours.actor.state_dict().items()}
     runners["conquer"].learn(1)
     assert any(not torch.equal(before[k], v) for k, v in ours.actor.state_dict().items())
+
+
+def test_summary_names_every_card_a_resumed_run_used():
+    from conquer_rl.train import _finish_summary
+
+    s = {"train_s": 1.0, "env_steps": 10, "collect_s": 0.5, "learn_s": 0.5, "evaluations": [], "iterations": 30,
+         "cards": [{"from_iteration": 0, "card": "A"}, {"from_iteration": 10, "card": "B"},
+                   {"from_iteration": 20, "card": "B", "compiled": True}]}
+    _finish_summary(s, 2.0)
+    assert s["card"] == "A (iterations 0-9), B (iterations 10-30)"
+    s["cards"] = s["cards"][:1]
+    _finish_summary(s, 2.0)
+    assert s["card"] == "A"
