@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Repack the GPU machine's wheels (from ../shared/device/stage.sh, 4 calls of 56 MiB) as an installed, xz-packed
 # site directory in 2 calls: the device tool often takes a machine back while it is being staged, so fewer staging
-# calls mean fewer lost starts. Warp's CPU JIT (warp-clang.so, 69 MB) goes in an optional third part: CUDA runs never
-# compile CPU kernels, and Warp loads that library only if it is present.
+# calls mean fewer lost starts. Warp's CPU JIT (warp-clang.so, 69 MB) goes in a third part: Warp loads it only if
+# present, 1-robot scenes on CUDA never need it, but scenes with several articulations do (Newton's builder colours
+# them with a CPU kernel: "'NoneType' object has no attribute 'wp_compile_cpp'" without it, seen on an H100).
 #   bash ../shared/device/stage.sh && bash benchmarks/device_stage.sh
 # Then, back to back:  carry [".device-wheels/s1"]  bash .device-wheels/s1/stage.sh
 #                      carry [".device-wheels/s2"]  bash .device-wheels/s2/stage.sh && source /tmp/gw/env.sh && CMD
-# (only if a run asks for CPU kernels: carry [".device-wheels/clang"]  bash .device-wheels/clang/stage.sh)
+#                      carry [".device-wheels/clang"]  bash .device-wheels/clang/stage.sh   (multi-robot scenes)
 set -euo pipefail
 ROOT=$(pwd); DW="$ROOT/.device-wheels"; WORK=$(mktemp -d)
 PART_MIB=${PART_MIB:-56}

@@ -10,6 +10,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from conquer_rl.mappo import ConquerRunner, MappoConfig, train_cfg
+from conquer_rl.train import use_tf32
 from learner_throughput import RolloutOnlyEnv, fill_rollout
 
 p = argparse.ArgumentParser()
@@ -17,6 +18,7 @@ p.add_argument("--device", default="cuda")
 p.add_argument("--worlds", type=int, default=4096)
 p.add_argument("--robots", type=int, default=3)
 a = p.parse_args()
+use_tf32(a.device)  # as `conquer train` does
 env = RolloutOnlyEnv(a.robots, a.worlds, a.device)
 runner = ConquerRunner(env, train_cfg("go2", env.layout, "base", MappoConfig()), log_dir=None, device=a.device)
 runner.alg.train_mode()

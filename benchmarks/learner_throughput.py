@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict
 
 from conquer_rl.mappo import ConquerRunner, MappoConfig, train_cfg
-from conquer_rl.train import compile_networks
+from conquer_rl.train import compile_networks, use_tf32
 from conquer_sim.embodiment import EMBODIMENTS, team_dim
 
 
@@ -53,6 +53,10 @@ def fill_rollout(runner) -> None:
             obs, rew, dones, extras = runner.env.step(runner.alg.act(obs))
             runner.alg.process_env_step(obs, rew, dones, extras)
         runner.alg.compute_returns(obs)
+
+
+def samples_per_update(runner) -> int:
+    return runner.cfg["num_steps_per_env"] * runner.env.num_envs
 
 
 def sync(device: str) -> None:
@@ -105,6 +109,7 @@ def main():
     p.add_argument("--out", default=None)
     a = p.parse_args()
     card = torch.cuda.get_device_name() if a.device.startswith("cuda") else "cpu"
+    use_tf32(a.device)  # as `conquer train` does
     results = []
     for n in a.robots:
         for algo in a.algos:
@@ -116,10 +121,11 @@ def main():
                 torch.manual_seed(0)
                 runner = ConquerRunner(env, cfg, log_dir=None, device=a.device)
                 if compiled:
-                    compiled = compile_networks(runner.actor, runner.critic, env.get_observations()[:256])
+                    rows = samples_per_update(runner) // runner.alg.num_mini_batches
+                    compiled = compile_networks(runner.actor, runner.critic, env.get_observations(), rows)
                 runner.alg.train_mode()
                 fill_rollout(runner)
-                samples = runner.cfg["num_steps_per_env"] * env.num_envs
+                samples = samples_per_update(runner)
                 rep = {"algo": algo, "compiled": compiled, "num_robots": n, "worlds": a.worlds,
                        "samples_per_update": samples, "card": card, **time_updates(runner, a.device, a.updates)}
                 rep["world_steps_per_s"] = round(samples / n / rep["update_s_median"], 1)

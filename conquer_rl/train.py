@@ -67,6 +67,14 @@ def card_name(device: str) -> str:
     return f"cpu ({os.cpu_count()} cores)"
 
 
+def use_tf32(device: str) -> None:
+    """On CUDA, TF32 tensor-core GEMMs for the networks (the precision JAX, and so MuJoCo Playground, uses by
+    default on GPUs); full-FP32 GEMMs were 15% of the update's GPU time on an H100
+    (benchmarks/results/learn_profile_h100_r3.txt)."""
+    if str(device).startswith("cuda"):
+        torch.backends.cuda.matmul.allow_tf32 = True
+
+
 def _write_json(path: Path, data) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2))
@@ -127,6 +135,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         _prepare_out(out, cfg_json, resume)
 
     torch.manual_seed(cfg.seed + rank)
+    use_tf32(device)
     view, envs = make_vec_env(cfg.tasks, cfg.num_envs, device, cfg.seed + 100_003 * rank)
     emb = envs[0].embodiment.name
     runner = ConquerRunner(view, train_cfg(emb, view.layout, cfg.mode, cfg.mappo), log_dir=str(out) if rank == 0
@@ -139,7 +148,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
     parent = backbone_hash(actor)
     compile = str(device).startswith("cuda") if compile is None else compile
     if compile:
-        compile = compile_networks(actor, critic, view.get_observations(), log)
+        rows = cfg.mappo.num_steps_per_env * view.num_envs // cfg.mappo.num_mini_batches
+        compile = compile_networks(actor, critic, view.get_observations(), rows, log)
     if regularizer is not None:
         regularizer.install(runner)
     timing = {"collect_s": 0.0, "learn_s": 0.0}
@@ -230,13 +240,19 @@ def _load_summary(out: Path) -> dict | None:
     return json.loads(p.read_text()) if p.is_file() else None
 
 
-def compile_networks(actor, critic, obs, log=print) -> bool:
-    """`torch.compile` the actor's and critic's networks in place (state-dict keys unchanged), checked by one
-    forward and backward pass on `obs`; if the compiler is unusable on this machine, both stay eager (warned)."""
+def compile_networks(actor, critic, obs, minibatch_rows: int | None = None, log=print) -> bool:
+    """`torch.compile` the actor's and critic's networks in place (state-dict keys unchanged), checked by a
+    no-grad forward on `obs` (the rollout's batch) and a forward and backward on `minibatch_rows` rows (the update's
+    batch; a second shape is where torch switches to a dynamic-shape graph, so both graphs are built and checked
+    here). If the compiler is unusable on this machine, both networks stay eager (warned)."""
     actor.mlp.compile()
     critic.mlp.compile()
+    rows = minibatch_rows or obs.batch_size[0]
+    batch = obs[torch.arange(rows, device=obs.device) % obs.batch_size[0]]
     try:
-        (actor(obs).sum() + critic(obs).sum()).backward()
+        with torch.no_grad():
+            actor(obs), critic(obs)
+        (actor(batch).sum() + critic(batch).sum()).backward()
         return True
     except Exception as err:  # noqa: BLE001 - any compiler failure (no Triton, no C compiler, ...)
         log(f"warning: torch.compile unusable here ({type(err).__name__}: {str(err)[:200]}); training eager")
