@@ -108,8 +108,10 @@ class PushEnv:
         compile = self.device.type == "cuda" if compile is None else compile
         self._evaluate_step = fused(self._evaluate, compile)
         self._observe_all = fused(self._observe, compile)
-        """The post-physics work (~750 small torch ops per step in eager mode) as two `torch.compile` units on CUDA,
-        where eager ops are launch-bound; eager on CPU, where kernel fusion buys little and compiling costs."""
+        self._start_episodes = fused(self._new_episodes, compile)
+        """The work around the physics (~750 small torch ops per step in eager mode) as three `torch.compile` units
+        on CUDA (evaluation, observation, episode starts), where eager ops are launch-bound; eager on CPU, where
+        kernel fusion buys little and compiling costs."""
         ev.apply_startup(self)
         self.reset()
 
@@ -197,19 +199,29 @@ class PushEnv:
         """Control steps whose actions had a NaN/inf (counted with `check_actions="deferred"`)."""
 
     # ------------------------------------------------------------------------------------------------------------
-    def _uniform(self, shape, lo, hi):
-        return torch.rand(shape, generator=self.generator, device=self.device) * (hi - lo) + lo
-
     def _reset_worlds(self, mask: torch.Tensor):
-        """Sample new episodes in the worlds of `mask` (E,) bool: object yaw, robot ring, target; no host sync."""
-        E, n, dev = self.num_envs, self.num_robots, self.device
-        psi = self._uniform((E,), -math.pi, math.pi)
+        """Sample new episodes in the worlds of `mask` (E,) bool: object yaw, robot ring, target; no host sync.
+        The random draws are eager (one generator stream, compiled or not), the sampling and buffer resets one
+        compiled unit on CUDA, the simulator's reset Warp kernels."""
+        E, n = self.num_envs, self.num_robots
+        draw = lambda *shape: torch.rand(shape, generator=self.generator, device=self.device)  # noqa: E731
+        u_yaw, u_x, u_y, u_ryaw = draw(E), draw(E, n), draw(E, n), draw(E, n)
+        u_target = draw(E) if self.spec.target.kind == "ring" else draw(E, 2)
+        q = self._start_episodes(mask, u_yaw, u_x, u_y, u_ryaw, u_target)
+        self.sim.reset_worlds(mask, joint_q=q, joint_qd=self._zero_qd)
+        ev.apply_reset(self, mask)
+
+    def _new_episodes(self, mask, u_yaw, u_x, u_y, u_ryaw, u_target) -> torch.Tensor:
+        """From uniform draws in [0, 1): the new episodes' joint coordinates (returned), targets and cleared
+        buffers in the worlds of `mask`. Pure torch (compiled on CUDA)."""
+        E = self.num_envs
+        psi = (2.0 * u_yaw - 1.0) * math.pi
         c, s = torch.cos(psi)[:, None], torch.sin(psi)[:, None]
         lx, ly, lyaw = self.spawn_local[:, 0], self.spawn_local[:, 1], self.spawn_local[:, 2]
         jx, jyaw = SPAWN_JITTER
-        rx = c * lx - s * ly + self._uniform((E, n), -jx, jx)
-        ry = s * lx + c * ly + self._uniform((E, n), -jx, jx)
-        ryaw = lyaw + psi[:, None] + self._uniform((E, n), -jyaw, jyaw)
+        rx = c * lx - s * ly + (2.0 * u_x - 1.0) * jx
+        ry = s * lx + c * ly + (2.0 * u_y - 1.0) * jx
+        ryaw = lyaw + psi[:, None] + (2.0 * u_ryaw - 1.0) * jyaw
         q = self.default_q.clone()
         if self.spec.embodiment == "go2":  # free joint: x, y (z from the default), quaternion
             robot_pose = torch.cat([rx[..., None], ry[..., None], yaw_quat(ryaw)], dim=-1)
@@ -218,15 +230,14 @@ class PushEnv:
         q[self._robot_pose_idx] = robot_pose
         zero = torch.zeros_like(psi)
         q[self._object_pose_idx] = torch.cat([torch.stack([zero, zero, zero + self.object_z0], -1), yaw_quat(psi)], -1)
-        self.sim.reset_worlds(mask, joint_q=q, joint_qd=self._zero_qd)
         # target: ring of radius r around the object (1 robot) or x, y in [-h, h] (teams)
         tgt = self.spec.target
         if tgt.kind == "ring":
-            theta = self._uniform((E,), 0.0, 2 * math.pi)
+            theta = u_target * (2 * math.pi)
             txy = torch.stack([tgt.radius * torch.cos(theta), tgt.radius * torch.sin(theta)], dim=-1)
         else:
-            txy = self._uniform((E, 2), -tgt.half_range, tgt.half_range)
-        new_target = torch.cat([txy, torch.full((E, 1), self.object_z0, device=dev)], dim=-1)
+            txy = (2.0 * u_target - 1.0) * tgt.half_range
+        new_target = torch.cat([txy, torch.full((E, 1), self.object_z0, device=txy.device)], dim=-1)
         m1 = mask[:, None]
         self.target_pos.copy_(torch.where(m1, new_target, self.target_pos))
         self.prev_distance.copy_(torch.where(mask, txy.norm(dim=-1), self.prev_distance))
@@ -239,7 +250,7 @@ class PushEnv:
             buf.copy_(torch.where(m3, 0.0, buf))
         self.feet_contact &= ~m3
         self.episode_sums.masked_fill_(mask, 0.0)
-        ev.apply_reset(self, mask)
+        return q
 
     def reset(self) -> dict:
         """Reset every world and return the observations."""

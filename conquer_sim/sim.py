@@ -81,6 +81,12 @@ class Simulator:
         self._body_q_t, self._body_qd_t = self.view(self.state_0.body_q), self.view(self.state_0.body_qd)
         self._object_force_t = self.view(self.object_contact.force_matrix)  # (E, n*B, 3)
         self._terrain_force_t = self.view(self.terrain_contact.force_matrix)  # (E*n*B, 1, 3)
+        # reset buffers: the per-world mask MuJoCo reads, the per-articulation mask eval_fk reads, joint-state views
+        self._world_mask_t = self.view(self._world_mask)
+        self._articulation_world = self.view(model.articulation_world).long()
+        self._joint_mask = wp.zeros(model.articulation_count, dtype=wp.bool, device=self.device)
+        self._joint_mask_t = self.view(self._joint_mask)
+        self._joint_q_t, self._joint_qd_t = self.view(self.state_0.joint_q), self.view(self.state_0.joint_qd)
 
     # ---------------------------------------------------------------------------------------------------------
     def _physics_step(self):
@@ -127,28 +133,16 @@ class Simulator:
         """Reset the worlds where `world_mask` (E,) bool is true: MuJoCo's warm-start/ctrl buffers are cleared and
         the joint state is set to the model defaults, or to `joint_q` / `joint_qd` (full flat arrays whose masked
         worlds' entries are used). No host synchronisation."""
-        mask = self.view(self._world_mask)
-        mask[: self.num_envs].copy_(world_mask)
+        self._world_mask_t[: self.num_envs].copy_(world_mask)
         self.solver.reset(self.state_0, world_mask=self._world_mask)
-        q, qd = self.view(self.state_0.joint_q), self.view(self.state_0.joint_qd)
         if joint_q is not None:
-            cw = self.scene.info["coords_per_world"]
-            sel = world_mask.repeat_interleave(cw)
-            q.copy_(torch.where(sel, joint_q, q))
+            sel = world_mask.repeat_interleave(self.scene.info["coords_per_world"])
+            self._joint_q_t.copy_(torch.where(sel, joint_q, self._joint_q_t))
         if joint_qd is not None:
-            dw = self.scene.info["dofs_per_world"]
-            sel = world_mask.repeat_interleave(dw)
-            qd.copy_(torch.where(sel, joint_qd, qd))
-        joint_world_mask = self._joint_mask(world_mask)
-        newton.eval_fk(self.model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0,
-                       mask=wp.from_torch(joint_world_mask))
-
-    def _joint_mask(self, world_mask: torch.Tensor) -> torch.Tensor:
-        """Per-articulation mask from a per-world mask (eval_fk's mask is per articulation)."""
-        if not hasattr(self, "_articulation_world"):
-            self._articulation_world = torch.as_tensor(self.model.articulation_world.numpy(), device=world_mask.device,
-                                                       dtype=torch.long)
-        return world_mask[self._articulation_world]
+            sel = world_mask.repeat_interleave(self.scene.info["dofs_per_world"])
+            self._joint_qd_t.copy_(torch.where(sel, joint_qd, self._joint_qd_t))
+        self._joint_mask_t.copy_(world_mask[self._articulation_world])  # eval_fk's mask is per articulation
+        newton.eval_fk(self.model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0, mask=self._joint_mask)
 
     def nonfinite_worlds(self) -> torch.Tensor:
         """(E,) bool: worlds whose body poses or velocities are not finite."""

@@ -191,7 +191,7 @@ def test_first_observation_of_an_episode_carries_no_stale_contact(point_env):
 
 @pytest.mark.parametrize("task", ["2d-cuboid-flat-point-mini", "1d-cube-rough-point-mini", "2d-cuboid-flat"])
 def test_compiled_step_matches_eager(task):
-    """`torch.compile` of the post-physics work (the CUDA default) captures each unit whole, with no graph break,
+    """`torch.compile` of the work around the physics (the CUDA default) captures each unit whole, with no graph break,
     and changes nothing over steps with resets. The eager backend runs Dynamo's capture without code generation
     (fast on 2 cores); the generated kernels are compared on the GPU by `benchmarks/env_throughput.py`."""
     import torch._dynamo
@@ -203,6 +203,7 @@ def test_compiled_step_matches_eager(task):
     twin = envs[1]
     twin._evaluate_step = torch.compile(twin._evaluate, backend="eager", fullgraph=True)
     twin._observe_all = torch.compile(twin._observe, backend="eager", fullgraph=True)
+    twin._start_episodes = torch.compile(twin._new_episodes, backend="eager", fullgraph=True)
     g = torch.Generator().manual_seed(0)
     for k in range(9):
         a = torch.rand(3, envs[0].num_robots, envs[0].action_dim, generator=g) * 2 - 1
