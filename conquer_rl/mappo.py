@@ -74,7 +74,8 @@ def train_cfg(embodiment: str, layout: dict, mode: str, cfg: MappoConfig = Mappo
 
 
 class ConquerPPO(PPO):
-    """rsl-rl's PPO update with one host sync per update instead of four per minibatch.
+    """rsl-rl's PPO update with one host read per update instead of four per minibatch (CUDA's sync debugger counts
+    39 synchronisations per update against rsl-rl's 119 on an H100, the rest from storage indexing and normalisers).
 
     rsl-rl reads each minibatch's KL on the host to adapt the learning rate (`kl_mean > ...`) and each loss with
     `.item()`; on a GPU every such read drains the launch queue. Here the learning rate is a device tensor shared
