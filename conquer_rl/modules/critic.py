@@ -60,8 +60,8 @@ class TeamValueNet(nn.Module):
         tokens = self.enc_robot(self.norm_robot(robots.reshape(B * n, R))).reshape(B, n, EMBED_DIM)
         query = (one_hot.unsqueeze(-1) * tokens).sum(1, keepdim=True)
         context = torch.cat([tokens, self.enc_object(self.norm_object(obj)).unsqueeze(1)], dim=1)
-        absent = torch.cat([~mask, torch.zeros(B, 1, dtype=torch.bool, device=x.device)], dim=1)
-        u = self.attend(query.squeeze(1), context, ~absent)
+        present = torch.cat([mask, torch.ones(B, 1, dtype=torch.bool, device=x.device)], dim=1)
+        u = self.attend(query.squeeze(1), context, present)
         return self.mlp(torch.cat([query.squeeze(1), u], dim=-1))
 
     def attend(self, query: torch.Tensor, context: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
