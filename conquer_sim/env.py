@@ -39,6 +39,11 @@ RECOMPILE_LIMIT = 64
 """Specialisations Dynamo keeps per compiled function before falling back to eager (torch's default is 8)."""
 
 
+def _centered(u: torch.Tensor, half: float) -> torch.Tensor:
+    """Uniform draws in [0, 1) mapped to [-half, half)."""
+    return (2.0 * u - 1.0) * half
+
+
 def fused(fn, compile: bool):
     """`fn` compiled with `torch.compile` (static shapes) when `compile`, falling back to eager with a warning if
     the compiler is unusable on this machine (e.g. no Triton or C compiler); `fn` itself otherwise."""
@@ -215,13 +220,13 @@ class PushEnv:
         """From uniform draws in [0, 1): the new episodes' joint coordinates (returned), targets and cleared
         buffers in the worlds of `mask`. Pure torch (compiled on CUDA)."""
         E = self.num_envs
-        psi = (2.0 * u_yaw - 1.0) * math.pi
+        psi = _centered(u_yaw, math.pi)
         c, s = torch.cos(psi)[:, None], torch.sin(psi)[:, None]
         lx, ly, lyaw = self.spawn_local[:, 0], self.spawn_local[:, 1], self.spawn_local[:, 2]
         jx, jyaw = SPAWN_JITTER
-        rx = c * lx - s * ly + (2.0 * u_x - 1.0) * jx
-        ry = s * lx + c * ly + (2.0 * u_y - 1.0) * jx
-        ryaw = lyaw + psi[:, None] + (2.0 * u_ryaw - 1.0) * jyaw
+        rx = c * lx - s * ly + _centered(u_x, jx)
+        ry = s * lx + c * ly + _centered(u_y, jx)
+        ryaw = lyaw + psi[:, None] + _centered(u_ryaw, jyaw)
         q = self.default_q.clone()
         if self.spec.embodiment == "go2":  # free joint: x, y (z from the default), quaternion
             robot_pose = torch.cat([rx[..., None], ry[..., None], yaw_quat(ryaw)], dim=-1)
@@ -236,7 +241,7 @@ class PushEnv:
             theta = u_target * (2 * math.pi)
             txy = torch.stack([tgt.radius * torch.cos(theta), tgt.radius * torch.sin(theta)], dim=-1)
         else:
-            txy = (2.0 * u_target - 1.0) * tgt.half_range
+            txy = _centered(u_target, tgt.half_range)
         new_target = torch.cat([txy, torch.full((E, 1), self.object_z0, device=txy.device)], dim=-1)
         m1 = mask[:, None]
         self.target_pos.copy_(torch.where(m1, new_target, self.target_pos))
