@@ -118,7 +118,7 @@ def _cmd_stream(args) -> int:
         mappo = mappo.replace(num_steps_per_env=args.rollout)
     cfg = StreamConfig(stream=stream, tasks=tasks, method=args.method, seed=args.seed, device=device,
                        budget=args.budget or (20 if point else 500), num_envs=args.num_envs or (64 if point else None),
-                       base_iterations=args.base_iterations or (40 if point else 500),
+                       base_iterations=args.base_iterations or (40 if point else 500), base_init=args.base_init,
                        eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo,
                        resume_within_stage=device.startswith("cuda"))
     out = args.out or f"runs/stream-{stream.replace('/', '_')}-{args.method}-s{args.seed}"
@@ -202,6 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
                     choices=["conquer", "finetune", "ewc", "scratch", "multihead", "random", "multitask"])
     st.add_argument("--budget", type=int, help="MAPPO iterations per task (default 500; 20 for point-mini)")
     st.add_argument("--base-iterations", type=int, help="iterations of the base-training step for theta")
+    st.add_argument("--base-init", help="backbone.safetensors that base training of theta starts from (default: "
+                                        "a fresh theta)")
     st.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
     st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
     st.add_argument("--rollout", type=int, help="steps per env per iteration")

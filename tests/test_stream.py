@@ -125,6 +125,35 @@ def test_finetune_is_measured(tmp_path):
     assert state["R"][1][0] == pytest.approx(R[1, 0])
 
 
+def test_memoised_evaluations_equal_fresh_ones(uninterrupted):
+    """Every SR in R that comes from `evals.json` is what a fresh simulation of the same files gives."""
+    from conquer_rl.train import evaluate_skill
+
+    evals = json.loads((uninterrupted / "evals.json").read_text())
+    state = json.loads((uninterrupted / "state.json").read_text())
+    old = state["skills"][TASKS[0]]  # stage 0's skill, memoised at stage 0 and read back for row 1 of R
+    hit = next(v for v in evals.values() if v["skill"] == old and v["task"] == TASKS[0])
+    fresh = evaluate_skill(old, TASKS[0], episodes=4, seed=10_000, backbone=state["backbone"])
+    assert fresh["sr"] == hit["sr"] and fresh["mean_return"] == hit["mean_return"]
+    assert state["R_task"][1][0] == state["R_task"][0][0] == hit["sr"]
+
+
+def test_base_stage_warm_starts_from_a_backbone(uninterrupted, tmp_path):
+    """`base_init`: theta starts from the given backbone (another seed's fresh theta would be far from it)."""
+    import dataclasses
+
+    from conquer_rl.skills import BACKBONE_FORMAT
+
+    init = uninterrupted / "stages" / "base" / "backbone.safetensors"
+    cfg = dataclasses.replace(config(), seed=11, base_init=str(init), base_iterations=1)
+    s = Stream(cfg, tmp_path / "warm")
+    s._base_stage()
+    a, b = read_artifact(init, BACKBONE_FORMAT)[0], read_artifact(s.state["backbone"], BACKBONE_FORMAT)[0]
+    weights = [k for k in a if k.startswith("backbone.") and k.endswith(("weight", "bias")) and "norm" not in k]
+    assert weights and max(float((a[k] - b[k]).abs().max()) for k in weights) < 0.02
+    assert json.loads((tmp_path / "warm" / "stages" / "base" / "config.json").read_text())["backbone"] == str(init)
+
+
 def test_leave_one_out_transfer(uninterrupted):
     from conquer_rl.continual.transfer import leave_one_out
 

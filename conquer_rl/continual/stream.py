@@ -1,17 +1,18 @@
 """`conquer stream`: the paper's Algorithm 1 (retrieve -> adapt -> update over a task stream) and Algorithm 2
 (routing evaluation after every stage), with the baselines in the same harness and budget.
 
-Stages: `base` (train theta on `base_tasks`, then the backbone's zero-shot SR b_j on every task), then one stage
+Stages: `base` (train theta on `base_tasks`, fresh or warm-started from `base_init`, then the backbone's zero-shot SR b_j on every task), then one stage
 per task i: initialise the adapter (method rule), train it with MAPPO for `budget` iterations, describe K rollouts,
 update-or-insert in the library, and evaluate every task j to fill row i of R (and of the task-aware matrix).
 Each finished stage is committed to `state.json` atomically; a killed run re-runs the unfinished stage from
 scratch (its directory is removed and the library restored from the stage's backup), so a resumed run ends with
-the same library and R as an uninterrupted one with the same seed.
+the same library and R as an uninterrupted one with the same seed. Evaluations are memoised by content (`_sr`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import random
@@ -75,6 +76,9 @@ class StreamConfig:
     base_tasks: tuple[str, ...] = ()
     """Tasks of the base-training mix for theta (default: the stream's tasks with distinct robot counts)."""
     base_iterations: int = 500
+    base_init: str | None = None
+    """Backbone file base training starts from (default: a fresh theta). The GPU stream warm-starts theta from
+    the committed 1d-cube-flat base run, so the mix's budget goes to the 2- and 3-robot tasks."""
     eval_episodes: int = 128
     eval_seed: int = 10_000
     descriptions: int = 16
@@ -95,6 +99,11 @@ class StreamConfig:
         d = dataclasses.asdict(self)
         d["tasks"], d["base_tasks"] = list(self.tasks), list(self.base_tasks)
         return d
+
+
+def _file_digest(path) -> str:
+    """SHA-256 (16 hex) of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def default_base_tasks(tasks) -> tuple[str, ...]:
@@ -125,6 +134,8 @@ class Stream:
         self.state = self._open_state()
         self._embedder = None
         self._library = None
+        self._evals_path = self.out / "evals.json"
+        self._evals = json.loads(self._evals_path.read_text()) if self._evals_path.is_file() else {}
 
     @classmethod
     def open(cls, out, log=print) -> "Stream":
@@ -244,18 +255,31 @@ class Stream:
 
     def _base_stage(self) -> None:
         d = self._begin("base")
-        train(self._train_cfg(self.cfg.base_tasks, "base", self.cfg.base_iterations), d, log=self.log,
-              resume=self._resumable(d))
+        train(self._train_cfg(self.cfg.base_tasks, "base", self.cfg.base_iterations, self.cfg.base_init), d,
+              log=self.log, resume=self._resumable(d))
         self.state["backbone"] = str(d / "backbone.safetensors")
         self.state["base_skill"] = str(d / "skill.safetensors")
         self.state["b"] = [self._sr(self.state["base_skill"], t) for t in self.cfg.tasks]
 
     def _sr(self, skill: str, task: str, facts: bool = False):
-        """SR of a skill on a task (fixed evaluation seed); the mean return goes to `state['returns']`."""
+        """SR of a skill on a task (fixed evaluation seed); the mean return goes to `self._last_return`.
+
+        An evaluation is a deterministic function of (skill bytes, backbone bytes, task, seed, episodes), so its SR
+        and return are memoised in `evals.json` (written at once; a killed run keeps them): an unchanged old skill
+        is not re-simulated in every later row of R (on a GPU each evaluation builds a fresh scene and runs up to
+        1000 eager control steps). `facts` (the stage's own rollouts for the describer) always simulates."""
+        key = f"{_file_digest(skill)}|{_file_digest(self.state['backbone'])}|{task}|{self.cfg.eval_seed}|" \
+              f"{self.cfg.eval_episodes}"
+        if not facts and key in self._evals:
+            hit = self._evals[key]
+            self._last_return = hit["mean_return"]
+            return hit["sr"]
         actor = load_policy(skill, task, self.state["backbone"], self.cfg.device)
         r = run_episodes(actor.merged_net().to(self.cfg.device), task, self.cfg.eval_episodes, self.cfg.device,
                          self.cfg.eval_seed, facts=facts)
         self._last_return = r["mean_return"]
+        self._evals[key] = {"sr": r["sr"], "mean_return": r["mean_return"], "skill": str(skill), "task": task}
+        _write_json(self._evals_path, self._evals)
         return r if facts else r["sr"]
 
     def _task_stage(self, i: int) -> None:
@@ -385,7 +409,7 @@ class Stream:
                    "card": st["card"], "task_ids": list(cfg.tasks), "R": st["R"], "R_task_aware": st["R_task"],
                    "return_task_aware": st.get("return_task", []),
                    "b": st["b"], "stages_done": len(st["R"]), "base_tasks": list(cfg.base_tasks),
-                   "base_iterations": cfg.base_iterations, "library": "library", "routes": st["routes"],
+                   "base_iterations": cfg.base_iterations, "base_init": cfg.base_init, "library": "library", "routes": st["routes"],
                    "library_actions": st["library_actions"], "wall_s": st["wall_s"],
                    "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed}
         if cfg.method == "multitask" and st["R"]:
