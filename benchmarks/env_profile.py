@@ -1,12 +1,14 @@
 """Where the full env step's time goes on a GPU: torch.profiler over compiled `PushEnv` steps (random actions), with
 the GPU's busy share (kernel time / wall) and the host time per step, so host-bound and GPU-bound overheads can be
-told apart.
+told apart. `--policy` profiles a training rollout step instead (rsl-rl's act + env step + storage + bookkeeping,
+compiled SAG actor and team critic), the collection half of a training iteration.
 
-    python benchmarks/env_profile.py --device cuda --worlds 4096 --robots 1 --out benchmarks/results/env_profile.txt
+    python benchmarks/env_profile.py --device cuda --worlds 4096 --robots 1 [--policy] --out benchmarks/results/x.txt
 """
 
 import argparse
 import sys
+import tempfile
 import time
 
 import torch
@@ -19,28 +21,62 @@ from conquer_sim.tasks import make_task
 TASK_FOR = {1: ("cube", (1.0, 1.0, 0.8), 5.0), 2: ("cuboid", (2.0, 1.0, 0.6), 20.0), 3: ("cuboid", (2.4, 1.2, 0.6), 30.0)}
 
 
+def random_step(env):
+    env.reset()
+    return lambda: env.step(0.5 * torch.randn(env.num_envs, env.num_robots, env.action_dim, device=env.device))
+
+
+def rollout_step(env):
+    """One step of rsl-rl's collection loop (`OnPolicyRunner.learn`) over `env` with the training networks."""
+    from conquer_rl.mappo import ConquerRunner, MappoConfig, train_cfg
+    from conquer_rl.train import compile_networks, use_tf32
+    from conquer_sim.rsl import RslPushEnv
+
+    use_tf32(str(env.device))
+    view = RslPushEnv(env)
+    cfg = MappoConfig()
+    runner = ConquerRunner(view, train_cfg(env.embodiment.name, view.layout, "base", cfg), device=str(env.device),
+                           log_dir=tempfile.mkdtemp())  # a writer, so the episode bookkeeping runs as in training
+    if env.device.type == "cuda":
+        compile_networks(runner.actor, runner.critic, view.get_observations(),
+                         cfg.num_steps_per_env * view.num_envs // cfg.num_mini_batches)
+    state = {"obs": view.get_observations()}
+    runner.alg.train_mode()
+
+    def step():
+        with torch.inference_mode():
+            if runner.alg.storage.step >= runner.alg.storage.num_transitions_per_env:
+                runner.alg.storage.clear()
+            obs, rew, dones, extras = view.step(runner.alg.act(state["obs"]))
+            runner.alg.process_env_step(obs, rew, dones, extras)
+            runner.logger.process_env_step(rew, dones, extras)
+            state["obs"] = obs
+
+    return step
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--device", default="cuda")
     p.add_argument("--worlds", type=int, default=4096)
     p.add_argument("--robots", type=int, default=1)
     p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--policy", action="store_true", help="profile rollout steps of a training runner")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     wp.config.quiet = True
     shape, size, mass = TASK_FOR[a.robots]
     env = PushEnv(make_task(a.robots, shape, size, mass, "flat"), num_envs=a.worlds, device=a.device)
     sync = torch.cuda.synchronize if env.device.type == "cuda" else (lambda: None)
-    act = lambda: 0.5 * torch.randn(env.num_envs, env.num_robots, env.action_dim, device=env.device)  # noqa: E731
-    env.reset()
+    step = rollout_step(env) if a.policy else random_step(env)
     for _ in range(20):  # compile, capture the physics graph
-        env.step(act())
+        step()
     sync()
     lines = []
     # host time per step: the host enqueues steps without waiting (GPU work overlaps) until the queue fills
     t0 = time.perf_counter()
     for _ in range(a.steps):
-        env.step(act())
+        step()
     host = (time.perf_counter() - t0) / a.steps
     sync()
     wall = (time.perf_counter() - t0) / a.steps
@@ -50,13 +86,13 @@ def main():
     sync()
     phys = (time.perf_counter() - phys0) / a.steps
     lines.append(f"{torch.cuda.get_device_name() if env.device.type == 'cuda' else 'cpu'}: {a.worlds} worlds x "
-                 f"{a.robots} robots; env step {1e3 * wall:.3f} ms (host enqueue {1e3 * host:.3f} ms), physics graph "
+                 f"{a.robots} robots; {'rollout' if a.policy else 'env'} step {1e3 * wall:.3f} ms (host enqueue {1e3 * host:.3f} ms), physics graph "
                  f"alone {1e3 * phys:.3f} ms")
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if env.device.type == "cuda" else [])
     with profile(activities=acts) as prof:
         t0 = time.perf_counter()
         for _ in range(a.steps):
-            env.step(act())
+            step()
         sync()
         pwall = time.perf_counter() - t0
     ev = prof.key_averages()
