@@ -116,6 +116,8 @@ def _cmd_stream(args) -> int:
     mappo = MappoConfig(num_steps_per_env=24, learning_rate=1e-3) if point else MappoConfig()
     if args.rollout:
         mappo = mappo.replace(num_steps_per_env=args.rollout)
+    if args.save_interval:
+        mappo = mappo.replace(save_interval=args.save_interval)
     cfg = StreamConfig(stream=stream, tasks=tasks, method=args.method, seed=args.seed, device=device,
                        budget=args.budget or (20 if point else 500), num_envs=args.num_envs or (64 if point else None),
                        base_iterations=args.base_iterations or (40 if point else 500), base_init=args.base_init,
@@ -207,6 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
     st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
     st.add_argument("--rollout", type=int, help="steps per env per iteration")
+    st.add_argument("--save-interval", type=int, help="iterations between checkpoints (default 50); a GPU stage "
+                                                      "killed mid-way resumes from its last one")
     st.add_argument("--seed", type=int, default=0)
     st.add_argument("--device", help="'cpu' or 'cuda' (default: cuda when available)")
     st.add_argument("--out", help="output directory (default runs/stream-<stream>-<method>-s<seed>); re-running "

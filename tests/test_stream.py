@@ -154,6 +154,18 @@ def test_base_stage_warm_starts_from_a_backbone(uninterrupted, tmp_path):
     assert json.loads((tmp_path / "warm" / "stages" / "base" / "config.json").read_text())["backbone"] == str(init)
 
 
+def test_gpu_style_stage_writes_its_summary_at_every_checkpoint(tmp_path):
+    """With `resume_within_stage` (GPU streams) a stage's training is chunked at its checkpoints, so a stage spread
+    over several device calls keeps complete timing in its summary."""
+    import dataclasses
+
+    cfg = dataclasses.replace(config(), resume_within_stage=True,
+                              mappo=MappoConfig(num_steps_per_env=8, learning_rate=1e-3, save_interval=1))
+    Stream(cfg, tmp_path / "gpu-style")._base_stage()
+    summary = json.loads((tmp_path / "gpu-style" / "stages" / "base" / "summary.json").read_text())
+    assert [c["iterations"] for c in summary["chunks"]] == [[0, 1], [1, 2]] and summary["evaluations"] == []
+
+
 def test_leave_one_out_transfer(uninterrupted):
     from conquer_rl.continual.transfer import leave_one_out
 

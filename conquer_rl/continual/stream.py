@@ -249,9 +249,12 @@ class Stream:
         return self.write_summary()
 
     def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None) -> TrainConfig:
+        # the stream evaluates every skill itself (eval_episodes=0); a stage that may be resumed on a GPU writes its
+        # summary at every checkpoint, so the throughput of a stage spread over several calls is complete
+        chunk = self.cfg.mappo.save_interval if self.cfg.resume_within_stage else 0
         return TrainConfig(tasks=tuple(tasks), mode=mode, num_envs=self.cfg.num_envs, iterations=iterations,
                            seed=self.cfg.seed, device=self.cfg.device, backbone=backbone, init_skill=init,
-                           eval_episodes=0, mappo=self.cfg.mappo)  # the stream evaluates every skill itself
+                           eval_every=chunk, eval_episodes=0, mappo=self.cfg.mappo)
 
     def _base_stage(self) -> None:
         d = self._begin("base")
