@@ -8,11 +8,13 @@ W=${1:-4096}; R=${2:-"1 2 3"}; T=${3:-flat}; TAG=${4:-run}
 export PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || echo "editable install failed"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu_$TAG.txt"
-python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R --terrain $T --out "$OUT/physics_$TAG.json" 2>&1 | grep -E "RESULT|Error|error|exceeded|overflow" | cut -c1-600
 PW=${PROBE_WORLDS:-$(printf '%s\n' $W | sort -n | tail -1)}
-for t in $T; do for r in $R; do for w in $PW; do
-  (cd benchmarks/reference_probe && PROBE_R=$r PROBE_TERRAIN=$t PROBE_GAP=0.02 timeout 200 python3 gpu_probe.py mjwarp_nc_il:$w:$r:$t 2>&1 | grep -E "RESULT|FAILED" | tee -a "$OUT/probe_$TAG.log")
-done; done; done
+for t in $T; do  # terrain by terrain, so a call cut off at its limit still returns whole terrains
+  python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R --terrain $t --out "$OUT/physics_$TAG.json" 2>&1 | grep -E "RESULT|Error|error|exceeded|overflow" | cut -c1-600
+  for r in $R; do for w in $PW; do
+    (cd benchmarks/reference_probe && PROBE_R=$r PROBE_TERRAIN=$t PROBE_GAP=0.02 timeout 200 python3 gpu_probe.py mjwarp_nc_il:$w:$r:$t 2>&1 | grep -E "RESULT|FAILED" | tee -a "$OUT/probe_$TAG.log")
+  done; done
+done
 if [ -n "${ENV_BENCH:-}" ]; then
   python3 benchmarks/env_throughput.py --device cuda --worlds 4096 --robots $R --terrain flat --out "$OUT/env_$TAG.json" 2>&1 | grep -E "RESULT|Error|error" | cut -c1-600
 fi
