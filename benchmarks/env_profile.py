@@ -17,8 +17,7 @@ from torch.profiler import ProfilerActivity, profile
 
 from conquer_sim.env import PushEnv
 from conquer_sim.tasks import make_task
-
-TASK_FOR = {1: ("cube", (1.0, 1.0, 0.8), 5.0), 2: ("cuboid", (2.0, 1.0, 0.6), 20.0), 3: ("cuboid", (2.4, 1.2, 0.6), 30.0)}
+from env_throughput import TASK_FOR  # the same scenes as the env throughput benchmark
 
 
 def random_step(env):
@@ -86,8 +85,8 @@ def main():
     sync()
     phys = (time.perf_counter() - phys0) / a.steps
     lines.append(f"{torch.cuda.get_device_name() if env.device.type == 'cuda' else 'cpu'}: {a.worlds} worlds x "
-                 f"{a.robots} robots; {'rollout' if a.policy else 'env'} step {1e3 * wall:.3f} ms (host enqueue {1e3 * host:.3f} ms), physics graph "
-                 f"alone {1e3 * phys:.3f} ms")
+                 f"{a.robots} robots; {'rollout' if a.policy else 'env'} step {1e3 * wall:.3f} ms (host enqueue "
+                 f"{1e3 * host:.3f} ms), physics graph alone {1e3 * phys:.3f} ms")
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if env.device.type == "cuda" else [])
     with profile(activities=acts) as prof:
         t0 = time.perf_counter()

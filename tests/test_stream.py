@@ -126,7 +126,7 @@ def test_finetune_is_measured(tmp_path):
 
 
 def test_memoised_evaluations_equal_fresh_ones(uninterrupted):
-    """Every SR in R that comes from `evals.json` is what a fresh simulation of the same files gives."""
+    """An SR that a later row of R reads from `evals.json` is what a fresh simulation of the same files gives."""
     from conquer_rl.train import evaluate_skill
 
     evals = json.loads((uninterrupted / "evals.json").read_text())

@@ -1,9 +1,10 @@
 """`conquer stream`: the paper's Algorithm 1 (retrieve -> adapt -> update over a task stream) and Algorithm 2
 (routing evaluation after every stage), with the baselines in the same harness and budget.
 
-Stages: `base` (train theta on `base_tasks`, fresh or warm-started from `base_init`, then the backbone's zero-shot SR b_j on every task), then one stage
-per task i: initialise the adapter (method rule), train it with MAPPO for `budget` iterations, describe K rollouts,
-update-or-insert in the library, and evaluate every task j to fill row i of R (and of the task-aware matrix).
+Stages: `base` (train theta on `base_tasks`, fresh or warm-started from `base_init`, then the backbone's zero-shot
+SR b_j on every task), then one stage per task i: initialise the adapter (method rule), train it with MAPPO for
+`budget` iterations, describe K rollouts, update-or-insert in the library, and evaluate every task j to fill row i
+of R (and of the task-aware matrix).
 Each finished stage is committed to `state.json` atomically; a killed run re-runs the unfinished stage from
 scratch (its directory is removed and the library restored from the stage's backup), so a resumed run ends with
 the same library and R as an uninterrupted one with the same seed. Evaluations are memoised by content (`_sr`).
@@ -412,7 +413,8 @@ class Stream:
                    "card": st["card"], "task_ids": list(cfg.tasks), "R": st["R"], "R_task_aware": st["R_task"],
                    "return_task_aware": st.get("return_task", []),
                    "b": st["b"], "stages_done": len(st["R"]), "base_tasks": list(cfg.base_tasks),
-                   "base_iterations": cfg.base_iterations, "base_init": cfg.base_init, "library": "library", "routes": st["routes"],
+                   "base_iterations": cfg.base_iterations, "base_init": cfg.base_init, "library": "library",
+                   "routes": st["routes"],
                    "library_actions": st["library_actions"], "wall_s": st["wall_s"],
                    "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed}
         if cfg.method == "multitask" and st["R"]:

@@ -58,11 +58,11 @@ class TeamValueNet(nn.Module):
         robots, obj, one_hot, mask = self.split(x)
         B, n, R = robots.shape
         tokens = self.enc_robot(self.norm_robot(robots.reshape(B * n, R))).reshape(B, n, EMBED_DIM)
-        query = (one_hot.unsqueeze(-1) * tokens).sum(1, keepdim=True)
+        query = (one_hot.unsqueeze(-1) * tokens).sum(1)  # robot i's own token (B, E)
         context = torch.cat([tokens, self.enc_object(self.norm_object(obj)).unsqueeze(1)], dim=1)
         present = torch.cat([mask, torch.ones(B, 1, dtype=torch.bool, device=x.device)], dim=1)
-        u = self.attend(query.squeeze(1), context, present)
-        return self.mlp(torch.cat([query.squeeze(1), u], dim=-1))
+        u = self.attend(query, context, present)
+        return self.mlp(torch.cat([query, u], dim=-1))
 
     def attend(self, query: torch.Tensor, context: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
         """`self.attn`'s math (packed q/k/v projections, 1/sqrt(dh) scaling, masked softmax, output projection)
