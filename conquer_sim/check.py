@@ -89,6 +89,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     samples = max(1, (steps - 1) // 10)
     obj_end = body_q[obj_ids, :2]
     disp = (obj_end - obj_start).norm(dim=-1)
+    lift = body_q[obj_ids, 2] - spec.object.size[2] / 2  # height (m) of the object's bottom face when it rests flat
     return {
         "task": spec.task_id, "embodiment": spec.embodiment, "num_robots": spec.num_robots, "terrain": spec.terrain.kind,
         "device": str(sim.device), "device_name": _device_name(sim.device), "num_envs": num_envs, "seconds": seconds,
@@ -100,6 +101,8 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
         "base_height_max": round(float(h_max), 4),
         "object_displacement_max": round(float(disp.nan_to_num(0).max()), 4),
         "object_displacement_mean": round(float(disp.nan_to_num(0).mean()), 4),
+        "object_bottom_end_min": round(float(lift.nan_to_num(math.inf).min()), 4),
+        "object_bottom_end_max": round(float(lift.nan_to_num(-math.inf).max()), 4),
         "object_speed_end_max": round(float(sim.view(sim.state_0.body_qd)[obj_ids, :3].norm(dim=-1).nan_to_num(0).max()), 4),
         "nan_resets": int(nan_resets), "overflow_world_steps": int(overflow_steps),
         "build_s": round(build_s, 3), "solver_init_s": round(init_s, 3), "first_step_s": round(first_step_s, 3),

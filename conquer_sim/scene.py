@@ -43,6 +43,17 @@ class SolverSettings:
     """nconmax per world = contacts_per_robot * n + contacts_extra (rough terrain doubles it)."""
     rows_per_contact: int = 4
     """njmax per world = rows_per_contact * nconmax + 32 per robot (pyramidal cones: 4 rows per condim-3 contact)."""
+    object_support_side: float = 0.5
+    """Rough terrain: an object whose footprint's shorter side is at least this (m) rests on an invisible plane at the
+    height field's top level instead of on the field itself; 0 disables this. A flat-bottomed object spanning >= 5
+    cells of 1-6 cm bumps is carried by the cells at the top level (one in six cells: the chance that none lies under
+    a 0.5 m side is (5/6)^36 = 0.14%), so the plane is the same support, while the object-vs-field triangle tests
+    (~290 triangle pairs per 1 m cube per physics step) were most of a rough step's collision time. Robots still
+    walk on the height field."""
+
+    def object_on_support_plane(self, spec: TaskSpec) -> bool:
+        return (spec.terrain.kind == "rough" and self.object_support_side > 0
+                and min(spec.object.size[:2]) >= self.object_support_side)
 
     def nconmax(self, num_robots: int, rough: bool) -> int:
         return (self.contacts_per_robot * num_robots + self.contacts_extra) * (2 if rough else 1)
@@ -123,6 +134,19 @@ def rough_heights(spec: TaskSpec) -> np.ndarray:
     return levels[rng.integers(0, len(levels), size=(n, n))].astype(np.float32)
 
 
+def _add_object_support_plane(scene: newton.ModelBuilder, field: int, cfg, top: float, num_envs: int,
+                               shapes_per_world: int, first_object_shape: int) -> int:
+    """Invisible plane at height `top` (m) that only the objects touch; the objects stop touching the field `field`."""
+    cfg = cfg.copy()
+    cfg.is_visible = False
+    plane = scene.add_ground_plane(height=top, cfg=cfg, label="object_support")
+    for w in range(num_envs):
+        base = w * shapes_per_world
+        for k in range(shapes_per_world):
+            scene.add_shape_collision_filter_pair(base + k, field if k >= first_object_shape else plane)
+    return plane
+
+
 def robot_template(spec: TaskSpec, shape_cfg) -> newton.ModelBuilder:
     return assets.go2_builder(shape_cfg) if spec.embodiment == "go2" else assets.point_builder()
 
@@ -171,6 +195,9 @@ def build_scene(spec: TaskSpec, num_envs: int, device: str | None = None,
         hf = newton.Heightfield(data=heights, nrow=heights.shape[0], ncol=heights.shape[1], hx=half, hy=half,
                                 min_z=float(heights.min()), max_z=float(heights.max()))
         ground = scene.add_shape_heightfield(heightfield=hf, cfg=ground_cfg, label="terrain")
+        if settings.object_on_support_plane(spec):
+            _add_object_support_plane(scene, ground, ground_cfg, float(heights.max()), num_envs, world.shape_count,
+                                      first_object_shape=world.shape_count - obj.shape_count)
     else:
         ground = scene.add_ground_plane(cfg=ground_cfg, label="terrain")
     model = scene.finalize(device=device)

@@ -7,7 +7,7 @@ import pytest
 
 from conquer_sim.check import hold_pose
 from conquer_sim.scene import build_scene
-from conquer_sim.tasks import CANONICAL_TASK_IDS, get_task
+from conquer_sim.tasks import CANONICAL_TASK_IDS, get_task, make_task
 
 
 @pytest.mark.parametrize("task, num_envs", [
@@ -31,6 +31,26 @@ def test_object_pushed_by_external_force_moves_then_rests():
     # 30 N stays below static friction: the cube must not slide
     r = hold_pose(get_task("1d-cube-flat"), 1, 1.0, "cpu", object_force=(30.0, 0.0))
     assert r["object_displacement_max"] < 0.02, r
+
+
+def test_rough_objects_rest_on_the_fields_top_level_and_slide():
+    # 1 x 1 m cube: its own support plane at the field's top level (6 cm); robots keep the field.
+    spec = get_task("1d-cube-rough")
+    s = build_scene(spec, 2, device="cpu")
+    labels = s.model.shape_label
+    plane = labels.index("object_support")
+    pairs = {tuple(sorted(p)) for p in s.model.shape_collision_filter_pairs}
+    obj = [k for k, b in enumerate(s.model.shape_body.numpy()) if b in set(s.object_body_ids.tolist())]
+    rob = [k for k, b in enumerate(s.model.shape_body.numpy()) if b in set(s.robot_body_ids.reshape(-1).tolist())]
+    assert all(tuple(sorted((k, s.ground_shape))) in pairs and tuple(sorted((k, plane))) not in pairs for k in obj)
+    assert all(tuple(sorted((k, plane))) in pairs and tuple(sorted((k, s.ground_shape))) not in pairs for k in rob)
+    # pushed with 56 N (friction 1.0 x 49 N to overcome), the cube slides and rests flat on the 6 cm level
+    r = hold_pose(spec, 2, 2.0, "cpu", object_force=(56.0, 0.0))
+    assert 0.1 < r["object_displacement_max"] < 2.0 and r["object_speed_end_max"] < 0.05, r
+    assert 0.055 < r["object_bottom_end_min"] <= r["object_bottom_end_max"] < 0.065, r
+    # a 0.3 m cube is too small to be carried by the top level alone: it keeps the height field
+    small = build_scene(make_task(1, "cube", (0.3, 0.3, 0.3), 2.0, "rough"), 1, device="cpu")
+    assert "object_support" not in small.model.shape_label
 
 
 def test_point_embodiment_holds_still():
