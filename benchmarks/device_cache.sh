@@ -12,16 +12,25 @@ WARP_DIR=$(python3 -c "import warp, warp.config as c; warp.init(); print(c.kerne
 INDUCTOR_DIR=${TORCHINDUCTOR_CACHE_DIR:-/tmp/torchinductor_$(whoami)}
 case "${1:-}" in
   save)
-    # CUDA binaries and their metadata only: Warp's generated .cu/.cpp sources and CPU objects are not needed to load
+    # Warp's CUDA binaries and their metadata (its generated sources and CPU objects are not needed to load), then the
+    # Inductor cache unless the two together would pass CAP_MIB (what comes back from a call is limited to 64 MiB)
     T=$(mktemp -d); mkdir -p "$T/warp"
     ( cd "$WARP_DIR" && find . \( -name '*.cubin' -o -name '*.ptx' -o -name '*.meta' \) -exec cp --parents {} "$T/warp/" \; )
-    [ -d "$INDUCTOR_DIR" ] && cp -r "$INDUCTOR_DIR" "$T/inductor"
-    tar cf - -C "$T" . | xz -T0 -6 | split -b 15M -d -a 1 - "$OUT/kcache."
+    tar cf - -C "$T" warp | xz -T0 -6 > "$T/all.xz"
+    if [ -d "$INDUCTOR_DIR" ]; then
+      cp -r "$INDUCTOR_DIR" "$T/inductor" && tar cf - -C "$T" inductor | xz -T0 -6 > "$T/ind.xz"
+      if [ $(( $(stat -c %s "$T/all.xz") + $(stat -c %s "$T/ind.xz") )) -le $(( ${CAP_MIB:-40} * 1048576 )) ]; then
+        cat "$T/ind.xz" >> "$T/all.xz"
+      else
+        echo "Inductor cache left out: $(stat -c %s "$T/ind.xz") bytes packed"
+      fi
+    fi
+    split -b 15M -d -a 1 "$T/all.xz" "$OUT/kcache."
     rm -rf "$T"; ls -la "$OUT"/kcache.* ;;
   restore)
     D=${2:?folder with kcache.* parts}
     if ls "$D"/kcache.* >/dev/null 2>&1; then
-      T=$(mktemp -d); cat "$D"/kcache.* | xz -d | tar xf - -C "$T"
+      T=$(mktemp -d); cat "$D"/kcache.* | xz -d | tar xif - -C "$T"  # -i: two archives back to back
       mkdir -p "$WARP_DIR" "$INDUCTOR_DIR"
       [ -d "$T/warp" ] && cp -rn "$T/warp/." "$WARP_DIR/"
       [ -d "$T/inductor" ] && cp -rn "$T/inductor/." "$INDUCTOR_DIR/"
