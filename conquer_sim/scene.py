@@ -47,7 +47,8 @@ class SolverSettings:
     """Rough terrain: an object whose footprint's shorter side is at least this (m) rests on an invisible plane at the
     height field's top level instead of on the field itself; 0 disables this. A flat-bottomed object spanning >= 5
     cells of 1-6 cm bumps is carried by the cells at the top level (one in six cells: the chance that none lies under
-    a 0.5 m side is (5/6)^36 = 0.14%), so the plane is the same support, while the object-vs-field triangle tests
+    a 0.5 m square is (5/6)^36 = 0.14%, under a 0.5 m prism's triangle about 2%; the smallest canonical prism,
+    1.2 m, covers ~80 cells), so the plane is the same support, while the object-vs-field triangle tests
     (~290 triangle pairs per 1 m cube per physics step) were most of a rough step's collision time. Robots still
     walk on the height field."""
 
@@ -137,6 +138,8 @@ def rough_heights(spec: TaskSpec) -> np.ndarray:
 def _add_object_support_plane(scene: newton.ModelBuilder, field: int, cfg, top: float, num_envs: int,
                                shapes_per_world: int, first_object_shape: int) -> int:
     """Invisible plane at height `top` (m) that only the objects touch; the objects stop touching the field `field`."""
+    object_body = scene.shape_body[first_object_shape]  # world 0's object: its shapes close every world's block
+    assert all(scene.shape_body[k] == object_body for k in range(first_object_shape, shapes_per_world))
     cfg = cfg.copy()
     cfg.is_visible = False
     plane = scene.add_ground_plane(height=top, cfg=cfg, label="object_support")
