@@ -75,7 +75,7 @@ def use_tf32(device: str) -> None:
         torch.backends.cuda.matmul.allow_tf32 = True
 
 
-def _write_json(path: Path, data) -> None:
+def write_json(path: Path, data) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2))
     os.replace(tmp, path)
@@ -226,7 +226,7 @@ def _prepare_out(out: Path, cfg_json: dict, resume: bool) -> None:
     elif out.exists() and any(out.glob("model_*.pt")):
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(cfg_path, cfg_json)
+    write_json(cfg_path, cfg_json)
 
 
 def _prune_checkpoints(out: Path, keep: int) -> None:
@@ -309,7 +309,7 @@ def _save_outputs(out: Path, cfg: TrainConfig, actor, critic, parent: str, summa
             shutil.copyfile(cfg.backbone, out / "backbone.safetensors")
     save_skill(out / "skill.safetensors", actor, critic, backbone=h, info=info)
     summary["backbone_hash"] = h
-    _write_json(out / "summary.json", summary)
+    write_json(out / "summary.json", summary)
 
 
 def _fmt_sr(ev: dict) -> str:

@@ -7,7 +7,7 @@ SR b_j on every task), then one stage per task i: initialise the adapter (method
 of R (and of the task-aware matrix).
 Each finished stage is committed to `state.json` atomically; a killed run re-runs the unfinished stage from
 scratch (its directory is removed and the library restored from the stage's backup), so a resumed run ends with
-the same library and R as an uninterrupted one with the same seed. Evaluations are memoised by content (`_sr`).
+the same library and R as an uninterrupted one with the same seed. Evaluations are memoised by content (`success_rate`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..mappo import MappoConfig
-from ..train import BASE_MIX, TrainConfig, _write_json, card_name, load_policy, run_episodes, train
+from ..train import BASE_MIX, TrainConfig, card_name, load_policy, run_episodes, train, write_json
 from . import metrics
 
 STREAMS = {
@@ -164,12 +164,12 @@ class Stream:
         self.out.mkdir(parents=True, exist_ok=True)
         state = {"config": cfg_json, "done": [], "b": None, "R": [], "R_task": [], "skills": {}, "routes": [],
                  "library_actions": [], "card": card_name(self.cfg.device), "wall_s": 0.0}
-        _write_json(self.state_path, state)
+        write_json(self.state_path, state)
         return state
 
     def _commit(self, stage: str) -> None:
         self.state["done"].append(stage)
-        _write_json(self.state_path, self.state)
+        write_json(self.state_path, self.state)
         backup = self.out / f"library.before-{stage}"
         if backup.exists():
             shutil.rmtree(backup)
@@ -246,7 +246,7 @@ class Stream:
             remaining = len(stages) - k - 1
             self.log(f"[stream] finished {stage}; ETA {remaining * (time.perf_counter() - t0) / done_now:.0f} s")
         self.state["wall_s"] += time.perf_counter() - t0
-        _write_json(self.state_path, self.state)
+        write_json(self.state_path, self.state)
         return self.write_summary()
 
     def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None) -> TrainConfig:
@@ -263,9 +263,9 @@ class Stream:
               log=self.log, resume=self._resumable(d))
         self.state["backbone"] = str(d / "backbone.safetensors")
         self.state["base_skill"] = str(d / "skill.safetensors")
-        self.state["b"] = [self._sr(self.state["base_skill"], t) for t in self.cfg.tasks]
+        self.state["b"] = [self.success_rate(self.state["base_skill"], t) for t in self.cfg.tasks]
 
-    def _sr(self, skill: str, task: str, facts: bool = False):
+    def success_rate(self, skill: str, task: str, facts: bool = False):
         """SR of a skill on a task (fixed evaluation seed); the mean return goes to `self._last_return`.
 
         An evaluation is a deterministic function of (skill bytes, backbone bytes, task, seed, episodes), so its SR
@@ -283,7 +283,7 @@ class Stream:
                          self.cfg.eval_seed, facts=facts)
         self._last_return = r["mean_return"]
         self._evals[key] = {"sr": r["sr"], "mean_return": r["mean_return"], "skill": str(skill), "task": task}
-        _write_json(self._evals_path, self._evals)
+        write_json(self._evals_path, self._evals)
         return r if facts else r["sr"]
 
     def _task_stage(self, i: int) -> None:
@@ -297,7 +297,7 @@ class Stream:
         if self.cfg.method == "ewc":
             self._ewc_consolidate(skill, task, d)
         self.state["skills"][task] = skill
-        own = self._sr(skill, task, facts=True)
+        own = self.success_rate(skill, task, facts=True)
         self._own_return = own["mean_return"]
         self._library_update(i, task, skill, own, d, route)
         self._evaluate_row(i, own["sr"])
@@ -311,11 +311,11 @@ class Stream:
             return prev, {"task": self.cfg.tasks[i], "source": "previous"}
         entry, dist = self.library.retrieve(self.query(self.cfg.tasks[i]))
         path = d / "init_skill.safetensors"
-        self._write_entry_skill(entry, path)
+        self.write_entry_skill(entry, path)
         return str(path), {"task": self.cfg.tasks[i], "source": entry.id, "source_task": entry.task_id,
                            "distance": float(dist)}
 
-    def _write_entry_skill(self, entry, path: Path) -> None:
+    def write_entry_skill(self, entry, path: Path) -> None:
         from ..skills import write_skill_file
 
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -353,11 +353,11 @@ class Stream:
         for j, t in enumerate(self.cfg.tasks):
             own = self.state["skills"].get(t)
             if self.routing == "shared":
-                sr = own_sr if j == i else self._sr(self.state["skills"][self.cfg.tasks[i]], t)
+                sr = own_sr if j == i else self.success_rate(self.state["skills"][self.cfg.tasks[i]], t)
                 row.append(sr)
                 row_task.append(sr)
                 continue
-            task_sr = (own_sr if j == i else self._sr(own, t)) if own else self.state["b"][j]
+            task_sr = (own_sr if j == i else self.success_rate(own, t)) if own else self.state["b"][j]
             row_task.append(task_sr)
             ret_task.append((self._own_return if j == i else self._last_return) if own else None)
             if self.routing == "task":
@@ -367,9 +367,9 @@ class Stream:
             entry = rng.choice(entries) if self.routing == "random" else self.library.retrieve(self.query(t))[0]
             path = self.out / "stages" / "routing" / f"{entry.id}-r{entry.revision}.safetensors"
             if not path.exists():
-                self._write_entry_skill(entry, path)
+                self.write_entry_skill(entry, path)
             same = own is not None and entry.id == self.state["entry_of_task"].get(t)
-            row.append(task_sr if same and entry.metadata.get("task_id") == t else self._sr(str(path), t))
+            row.append(task_sr if same and entry.metadata.get("task_id") == t else self.success_rate(str(path), t))
         self.state["R"].append(row)
         self.state["R_task"].append(row_task)
         self.state.setdefault("return_task", []).append(ret_task)
@@ -401,7 +401,7 @@ class Stream:
                 skill = str(run / "skill.safetensors")
             spent, r = spent + n, r + 1
         self.state["skills"]["joint"] = skill
-        row = [self._sr(skill, t) for t in self.cfg.tasks]
+        row = [self.success_rate(skill, t) for t in self.cfg.tasks]
         self.state["R"], self.state["R_task"] = [row], [row]
 
     # ---- outputs -------------------------------------------------------------------------------------------------
@@ -426,7 +426,7 @@ class Stream:
             Rt = np.array(st["R_task"], dtype=float)
             summary["bwt_task_aware"] = metrics.bwt(Rt)
             summary["final_sr_task_aware"] = metrics.final_sr(Rt)
-        _write_json(self.out / "summary.json", summary)
+        write_json(self.out / "summary.json", summary)
         return summary
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..train import _write_json
+from ..train import write_json
 from .stream import Stream
 
 
@@ -27,9 +27,9 @@ def leave_one_out(stream_dir, top_k: int = 3, log=print) -> dict:
         for e, d in ranked:
             path = Path(stream_dir) / "stages" / "routing" / f"{e.id}-r{e.revision}.safetensors"
             if not path.exists():
-                stream._write_entry_skill(e, path)
+                stream.write_entry_skill(e, path)
             rows.append({"entry": e.id, "source_task": e.task_id, "distance": float(d),
-                         "sr": stream._sr(str(path), task)})
+                         "sr": stream.success_rate(str(path), task)})
         top, rest = rows[:top_k], rows[top_k:]
         mean = (lambda rs: sum(r["sr"] for r in rs) / len(rs) if rs else None)
         targets.append({"task": task, "candidates": rows, "top_k_mean_sr": mean(top), "rest_mean_sr": mean(rest)})
@@ -39,7 +39,7 @@ def leave_one_out(stream_dir, top_k: int = 3, log=print) -> dict:
     out = {"stream": stream.cfg.stream, "method": stream.cfg.method, "top_k": top_k, "targets": targets,
            "top_k_mean_sr": sum(tops) / len(tops) if tops else None,
            "rest_mean_sr": sum(rests) / len(rests) if rests else None}
-    _write_json(Path(stream_dir) / "transfer.json", out)
+    write_json(Path(stream_dir) / "transfer.json", out)
     return out
 
 
