@@ -136,7 +136,7 @@ def rough_heights(spec: TaskSpec) -> np.ndarray:
 
 
 def _add_object_support_plane(scene: newton.ModelBuilder, field: int, cfg, top: float, num_envs: int,
-                               shapes_per_world: int, first_object_shape: int) -> int:
+                               shapes_per_world: int, first_object_shape: int) -> None:
     """Invisible plane at height `top` (m) that only the objects touch; the objects stop touching the field `field`."""
     object_body = scene.shape_body[first_object_shape]  # world 0's object: its shapes close every world's block
     assert all(scene.shape_body[k] == object_body for k in range(first_object_shape, shapes_per_world))
@@ -147,7 +147,6 @@ def _add_object_support_plane(scene: newton.ModelBuilder, field: int, cfg, top: 
         base = w * shapes_per_world
         for k in range(shapes_per_world):
             scene.add_shape_collision_filter_pair(base + k, field if k >= first_object_shape else plane)
-    return plane
 
 
 def robot_template(spec: TaskSpec, shape_cfg) -> newton.ModelBuilder:

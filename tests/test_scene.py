@@ -40,8 +40,10 @@ def test_rough_objects_rest_on_the_fields_top_level_and_slide():
     labels = s.model.shape_label
     plane = labels.index("object_support")
     pairs = {tuple(sorted(p)) for p in s.model.shape_collision_filter_pairs}
-    obj = [k for k, b in enumerate(s.model.shape_body.numpy()) if b in set(s.object_body_ids.tolist())]
-    rob = [k for k, b in enumerate(s.model.shape_body.numpy()) if b in set(s.robot_body_ids.reshape(-1).tolist())]
+    shape_body = s.model.shape_body.numpy()
+    object_bodies, robot_bodies = set(s.object_body_ids.tolist()), set(s.robot_body_ids.reshape(-1).tolist())
+    obj = [k for k, b in enumerate(shape_body) if b in object_bodies]
+    rob = [k for k, b in enumerate(shape_body) if b in robot_bodies]
     assert all(tuple(sorted((k, s.ground_shape))) in pairs and tuple(sorted((k, plane))) not in pairs for k in obj)
     assert all(tuple(sorted((k, plane))) in pairs and tuple(sorted((k, s.ground_shape))) not in pairs for k in rob)
     # pushed with 56 N (friction 1.0 x 49 N to overcome), the cube slides and rests flat on the 6 cm level
