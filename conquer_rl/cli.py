@@ -6,6 +6,11 @@ import argparse
 import json
 import sys
 
+from .pretrained import POINT_MINI_BACKBONE
+
+POINT_DEMO_BUDGET = 40
+"""MAPPO iterations per task of the CPU demo stream (point-mini)."""
+
 
 def _cmd_tasks(args) -> int:
     from conquer_sim.tasks import list_tasks
@@ -65,6 +70,8 @@ def _cmd_train(args) -> int:
     mappo = MappoConfig(save_interval=args.save_interval)
     if args.rollout:
         mappo = mappo.replace(num_steps_per_env=args.rollout)
+    if args.lr:
+        mappo = mappo.replace(learning_rate=args.lr)
     cfg = TrainConfig(tasks=tasks, mode=mode, num_envs=args.num_envs, iterations=args.iterations, seed=args.seed,
                       device=args.device, backbone=args.backbone, init_skill=args.init, eval_every=args.eval_every,
                       eval_episodes=args.eval_episodes, eval_initial=args.eval_initial, mappo=mappo)
@@ -118,9 +125,15 @@ def _cmd_stream(args) -> int:
         mappo = mappo.replace(num_steps_per_env=args.rollout)
     if args.save_interval:
         mappo = mappo.replace(save_interval=args.save_interval)
+    # point-mini streams start from the shipped point backbone (conquer_rl/pretrained/), so the demo's minutes go to
+    # the stream itself; --base-init none trains theta from scratch
+    base_init = None if args.base_init == "none" else args.base_init or (str(POINT_MINI_BACKBONE) if point else None)
+    base_iterations = args.base_iterations if args.base_iterations is not None else \
+        (0 if point and base_init == str(POINT_MINI_BACKBONE) else 40 if point else 500)
     cfg = StreamConfig(stream=stream, tasks=tasks, method=args.method, seed=args.seed, device=device,
-                       budget=args.budget or (20 if point else 500), num_envs=args.num_envs or (64 if point else None),
-                       base_iterations=args.base_iterations or (40 if point else 500), base_init=args.base_init,
+                       budget=args.budget or (POINT_DEMO_BUDGET if point else 500),
+                       num_envs=args.num_envs or (64 if point else None),
+                       base_iterations=base_iterations, base_init=base_init,
                        eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo,
                        resume_within_stage=device.startswith("cuda"))
     out = args.out or f"runs/stream-{stream.replace('/', '_')}-{args.method}-s{args.seed}"
@@ -167,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
     tr.add_argument("--iterations", type=int, default=500, help="PPO iterations (default 500, the paper's budget)")
     tr.add_argument("--rollout", type=int, help="steps per env per iteration (default 48, the paper's)")
+    tr.add_argument("--lr", type=float, help="initial learning rate (default 3e-4, the paper's; the adaptive "
+                                             "schedule moves it)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--device", default="cpu", help="'cpu' or 'cuda' (torchrun sets cuda:LOCAL_RANK itself)")
     tr.add_argument("--out", help="run directory (default runs/<task>-<mode>-s<seed>)")
@@ -202,10 +217,14 @@ def build_parser() -> argparse.ArgumentParser:
                                      "(default: point-mini on CPU, canonical14 on GPU)")
     st.add_argument("--method", default="conquer",
                     choices=["conquer", "finetune", "ewc", "scratch", "multihead", "random", "multitask"])
-    st.add_argument("--budget", type=int, help="MAPPO iterations per task (default 500; 20 for point-mini)")
-    st.add_argument("--base-iterations", type=int, help="iterations of the base-training step for theta")
-    st.add_argument("--base-init", help="backbone.safetensors that base training of theta starts from (default: "
-                                        "a fresh theta)")
+    st.add_argument("--budget", type=int, help="MAPPO iterations per task (default 500; %d for point-mini)"
+                    % POINT_DEMO_BUDGET)
+    st.add_argument("--base-iterations", type=int, help="iterations of the base-training step for theta (0: "
+                                                        "theta is --base-init unchanged; default 500, 0 for "
+                                                        "point-mini)")
+    st.add_argument("--base-init", help="backbone.safetensors that base training of theta starts from, or "
+                                        "'none' (default: a fresh theta; the shipped point-mini backbone for "
+                                        "point-mini streams)")
     st.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
     st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
     st.add_argument("--rollout", type=int, help="steps per env per iteration")

@@ -208,7 +208,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
             _finish_summary(summary, wall_before + time.perf_counter() - t_start)
             _save_outputs(out, cfg, actor, critic, parent, summary)
             _prune_checkpoints(out, keep=2)
-    if rank == 0 and not summary["evaluations"] and cfg.eval_episodes > 0:  # resumed after the last iteration
+    if rank == 0 and cfg.iterations == 0:  # no training: the outputs are the initial policy (e.g. a shipped theta)
+        _finish_summary(summary, wall_before + time.perf_counter() - t_start)
+        _save_outputs(out, cfg, actor, critic, parent, summary)
+    elif rank == 0 and not summary["evaluations"] and cfg.eval_episodes > 0:  # resumed after the last iteration
         _finish_summary(summary, summary["wall_s"])
     return summary
 

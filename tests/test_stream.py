@@ -154,6 +154,24 @@ def test_base_stage_warm_starts_from_a_backbone(uninterrupted, tmp_path):
     assert json.loads((tmp_path / "warm" / "stages" / "base" / "config.json").read_text())["backbone"] == str(init)
 
 
+def test_zero_base_iterations_take_the_init_backbone_unchanged(uninterrupted, tmp_path):
+    """`base_iterations=0` (the CPU demo with the shipped backbone): theta is `base_init` bit for bit, its zero-shot
+    SR b_j is still measured, and 0 iterations without a backbone to take are refused."""
+    import dataclasses
+
+    from conquer_rl.skills import BACKBONE_FORMAT
+
+    init = uninterrupted / "stages" / "base" / "backbone.safetensors"
+    s = Stream(dataclasses.replace(config(), seed=12, base_init=str(init), base_iterations=0), tmp_path / "as-is")
+    s._base_stage()
+    a, b = read_artifact(init, BACKBONE_FORMAT), read_artifact(s.state["backbone"], BACKBONE_FORMAT)
+    assert a[0].keys() == b[0].keys() and all(torch.equal(a[0][k], b[0][k]) for k in a[0])
+    assert a[1]["backbone_hash"] == b[1]["backbone_hash"]
+    assert len(s.state["b"]) == len(TASKS) and all(0.0 <= v <= 1.0 for v in s.state["b"])
+    with pytest.raises(ValueError, match="--base-init"):
+        Stream(dataclasses.replace(config(), base_iterations=0), tmp_path / "refused")
+
+
 def test_gpu_style_stage_writes_its_summary_at_every_checkpoint(tmp_path):
     """With `resume_within_stage` (GPU streams) a stage's training is chunked at its checkpoints, so a stage spread
     over several device calls keeps complete timing in its summary."""

@@ -77,9 +77,11 @@ class StreamConfig:
     base_tasks: tuple[str, ...] = ()
     """Tasks of the base-training mix for theta (default: the stream's tasks with distinct robot counts)."""
     base_iterations: int = 500
+    """Iterations of base training (0: theta is `base_init` unchanged, e.g. the shipped point-mini backbone)."""
     base_init: str | None = None
     """Backbone file base training starts from (default: a fresh theta). The GPU stream warm-starts theta from
-    the committed 1d-cube-flat base run, so the mix's budget goes to the 2- and 3-robot tasks."""
+    the committed 1d-cube-flat base run, so the mix's budget goes to the 2- and 3-robot tasks; the CPU demo uses
+    the shipped `POINT_MINI_BACKBONE` with 0 base iterations."""
     eval_episodes: int = 128
     eval_seed: int = 10_000
     descriptions: int = 16
@@ -126,6 +128,8 @@ class Stream:
     def __init__(self, cfg: StreamConfig, out, log=print):
         if cfg.method not in METHODS:
             raise ValueError(f"--method {cfg.method!r}: use one of {sorted(METHODS)}")
+        if cfg.base_iterations == 0 and not cfg.base_init:
+            raise ValueError("--base-iterations 0 uses the --base-init backbone as theta unchanged: pass --base-init")
         self.cfg, self.out, self.log = cfg, Path(out), log
         self.mode, self.init_rule, self.routing = METHODS[cfg.method]
         if not cfg.base_tasks:
