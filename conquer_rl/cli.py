@@ -53,7 +53,7 @@ def _quiet_warp() -> None:
     if not os.environ.get("CONQUER_VERBOSE"):
         import warp as wp
 
-        wp.config.quiet = True
+        wp.config.log_level = wp.LOG_WARNING  # Warp's banner and per-module load lines (1.19: `quiet` is gone)
 
 
 def _cmd_train(args) -> int:

@@ -10,8 +10,12 @@ rm -rf "$OUT"
 mkdir -p "$OUT"
 # the backbone's own LocHead is the zero-shot policy (a fresh adapter: LoRA B = 0, a copy of the base head)
 conquer train --task "$TASK" --backbone "$THETA" --mode adapter --iterations 0 --eval-episodes 0 --out "$OUT/zero-shot" >/dev/null
+echo "zero-shot (the backbone's own LocHead):"
 conquer eval --skill "$OUT/zero-shot/skill.safetensors" --task "$TASK" --episodes "$EPISODES"
+echo "training a LoRA + LocHead adapter for $ITERS iterations on $ENVS worlds (TensorBoard: $OUT/adapter) ..."
 conquer train --task "$TASK" --backbone "$THETA" --mode adapter --iterations "$ITERS" --num-envs "$ENVS" \
-  --rollout 24 --lr 1e-3 --eval-episodes 0 --out "$OUT/adapter" | tail -3
+  --rollout 24 --lr 1e-3 --eval-episodes 0 --out "$OUT/adapter" >/dev/null
+echo "after training:"
 conquer eval --skill "$OUT/adapter/skill.safetensors" --task "$TASK" --episodes "$EPISODES"
+echo "exported (TorchScript and ONNX, max |difference| against torch):"
 conquer export --skill "$OUT/adapter/skill.safetensors" --task "$TASK" --out "$OUT/export" | grep -E "max_abs|policy"

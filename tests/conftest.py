@@ -11,5 +11,5 @@ os.environ.setdefault("CONQUER_CACHE", os.path.join(os.path.dirname(__file__), "
 def quiet_warp():
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING  # Warp 1.19: `quiet` no longer silences it
     yield
