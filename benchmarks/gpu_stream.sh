@@ -5,11 +5,14 @@
 # archive to results/gpu/<NAME> and call again until the stream is finished.
 #   LIMIT=480 bash benchmarks/gpu_stream.sh NAME [conquer stream args...]
 # The GPU image has sentence-transformers but not the MiniLM weights: stage with benchmarks/device_stage.sh and make
-# all four staging calls (s1, s2, x1, x2) before this one.
+# all five staging calls (q1..q5, benchmarks/device_parts.sh) before this one. A carried .device-wheels/kc (kernel
+# cache of an earlier machine, benchmarks/device_cache.sh) is restored first; KCACHE=save saves this machine's after
+# the stream (parts $OUT/kcache.*).
 set -euo pipefail
 NAME=$1; shift
 python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || python3 -m pip install -q --no-deps -e .
 RUN="$OUT/$NAME"
+[ -d .device-wheels/kc ] && bash benchmarks/device_cache.sh restore .device-wheels/kc
 mkdir -p "$RUN"
 LIMIT=${LIMIT:-480}
 [ -d "results/gpu/$NAME" ] && cp -r "results/gpu/$NAME/." "$RUN/"
@@ -26,3 +29,4 @@ for d in {p.parent for p in pathlib.Path(sys.argv[1]).rglob("model_*.pt")}:
         p.unlink()
 PY
 tar cf "$OUT/$NAME.tar" -C "$OUT" "$NAME" && rm -rf "$RUN"
+if [ "${KCACHE:-}" = save ]; then bash benchmarks/device_cache.sh save; fi
