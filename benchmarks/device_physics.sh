@@ -11,7 +11,7 @@ python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 ||
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu_$TAG.txt"
 PW=${PROBE_WORLDS:-$(printf '%s\n' $W | sort -n | tail -1)}
 for t in $T; do  # terrain by terrain, so a call cut off at its limit still returns whole terrains
-  python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R --terrain $t --out "$OUT/physics_$TAG.json" 2>&1 | grep -E "RESULT|Error|error|exceeded|overflow" | cut -c1-600
+  python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R --terrain $t --out "$OUT/physics_$TAG.json" 2>&1 | grep -E "PROGRESS|RESULT|Error|error|exceeded|overflow" | cut -c1-600
   [ "${PROBE:-1}" = 0 ] && continue
   for r in $R; do for w in $PW; do
     (cd benchmarks/reference_probe && PROBE_R=$r PROBE_TERRAIN=$t PROBE_GAP=0.02 timeout 200 python3 gpu_probe.py mjwarp_nc_il:$w:$r:$t 2>&1 | grep -E "RESULT|FAILED" | tee -a "$OUT/probe_$TAG.log")

@@ -43,7 +43,8 @@ def main():
                 shape, size, mass = TASK_FOR[r]
                 spec = make_task(r, shape, size, mass, terrain)
                 t0 = time.time()
-                rep = hold_pose(spec, n, a.seconds, a.device, timed_steps=a.timed_steps)
+                rep = hold_pose(spec, n, a.seconds, a.device, timed_steps=a.timed_steps,
+                                log=lambda line: print("PROGRESS", line, flush=True))
                 rep["wall_s"] = round(time.time() - t0, 1)
                 print("RESULT", json.dumps(rep), flush=True)
                 results.append(rep)

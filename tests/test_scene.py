@@ -56,7 +56,10 @@ def test_rough_objects_rest_on_the_fields_top_level_and_slide():
 
 
 def test_point_embodiment_holds_still():
-    r = hold_pose(get_task("2d-cuboid-flat-point"), 2, 1.0, "cpu")
+    phases = []
+    r = hold_pose(get_task("2d-cuboid-flat-point"), 2, 1.0, "cpu", log=phases.append)
+    # the phase lines a cut-off device call leaves behind, in order
+    assert [p.split(": ")[1].split(" ")[0] for p in phases] == ["scene", "solver", "first", "checked"], phases
     assert r["nan_resets"] == 0 and r["bodies_per_robot"] == 1 and r["dofs_per_robot"] == 3
     assert math.isclose(r["base_height_min"], 0.25, abs_tol=1e-3) and r["object_displacement_max"] < 0.01
 
