@@ -19,7 +19,7 @@ LIMIT=${LIMIT:-480}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 timeout "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
   | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model" >> "$RUN/stream.log" || true
-grep -E "^\[stream\]|Error|error" "$RUN/stream.log" | tail -20
+grep -E "^\[stream\]|Error|error" "$RUN/stream.log" | tail -20 || true  # no match must not end the call before its archive is written
 # keep the newest checkpoint of each run (the device tool returns a limited size and number of files)
 python3 - "$RUN" <<'PY'
 import pathlib, re, sys

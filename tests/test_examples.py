@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 MIN_SHIPPED_SR = 0.75
 """The shipped theta's zero-shot SR on 1d-cube-flat-point-mini was 29/32 (0.906) at its last training evaluation."""
@@ -41,6 +43,9 @@ def test_custom_stream_file_lists_registered_tasks():
     ids = resolve_stream(str(ROOT / "examples" / "custom_stream.txt"))
     assert ids == ("1d-cube-flat-point-mini", "2d-cuboid-flat-point-mini", "2d-tri-flat-point-mini")
     assert [get_task(i).num_robots for i in ids] == [1, 2, 2]
+    assert resolve_stream("2d-cube-rough-1.2x1.2x0.8-12kg") == ("2d-cube-rough-1.2x1.2x0.8-12kg",)  # one task
+    with pytest.raises(ValueError, match="a task id, a comma-separated list"):
+        resolve_stream("no-such-task")
 
 
 def test_shipped_point_backbone_matches_its_provenance_and_solves_its_tasks():

@@ -60,8 +60,14 @@ def resolve_stream(stream: str) -> tuple[str, ...]:
         return tuple(i for i in ids if i)
     if "," in stream:
         return tuple(t.strip() for t in stream.split(",") if t.strip())
-    raise ValueError(f"--stream {stream!r}: use one of {sorted(STREAMS)}, a comma-separated list of task ids, or a "
-                     "file with one task id per line")
+    from conquer_sim.tasks import get_task
+
+    try:
+        return (get_task(stream).task_id,)  # a one-task stream
+    except (KeyError, ValueError):
+        pass
+    raise ValueError(f"--stream {stream!r}: use one of {sorted(STREAMS)}, a task id, a comma-separated list of task "
+                     "ids, or a file with one task id per line")
 
 
 @dataclass
