@@ -11,8 +11,8 @@ import sys
 import time
 
 import torch
-import warp as wp
 
+from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
 
 
@@ -24,7 +24,7 @@ def main():
     p.add_argument("--episode-steps", type=int, default=7, help="short episodes, so resets happen in the check")
     p.add_argument("--device", default="cpu")
     a = p.parse_args()
-    wp.config.quiet = True
+    quiet_warp()
     t0 = time.perf_counter()
     eager, compiled = (PushEnv(a.task, num_envs=a.worlds, device=a.device, compile=c) for c in (False, True))
     for e in (eager, compiled):

@@ -17,6 +17,7 @@ import torch
 import warp as wp
 from torch.profiler import ProfilerActivity, profile
 
+from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
 
 
@@ -29,7 +30,7 @@ def main():
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--out")
     a = p.parse_args()
-    wp.config.quiet = True
+    quiet_warp()
     env = PushEnv(a.task, num_envs=a.worlds, device=a.device, compile=a.compile)
     act = torch.randn(env.num_envs, env.num_robots, env.action_dim, device=env.device) * 0.3
     for _ in range(3):

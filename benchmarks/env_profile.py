@@ -12,9 +12,9 @@ import tempfile
 import time
 
 import torch
-import warp as wp
 from torch.profiler import ProfilerActivity, profile
 
+from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
 from conquer_sim.tasks import make_task
 from env_throughput import TASK_FOR  # the same scenes as the env throughput benchmark
@@ -63,7 +63,7 @@ def main():
     p.add_argument("--policy", action="store_true", help="profile rollout steps of a training runner")
     p.add_argument("--out", default=None)
     a = p.parse_args()
-    wp.config.quiet = True
+    quiet_warp()
     shape, size, mass = TASK_FOR[a.robots]
     env = PushEnv(make_task(a.robots, shape, size, mass, "flat"), num_envs=a.worlds, device=a.device)
     sync = torch.cuda.synchronize if env.device.type == "cuda" else (lambda: None)

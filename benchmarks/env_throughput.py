@@ -15,6 +15,7 @@ import time
 import torch
 import warp as wp
 
+from conquer_sim import quiet_warp
 from conquer_sim.check import hold_pose
 from conquer_sim.env import PushEnv
 from conquer_sim.tasks import make_task
@@ -32,7 +33,7 @@ def main():
     p.add_argument("--out", default=None)
     p.add_argument("--compile", choices=["on", "off", "both"], default="both")
     a = p.parse_args()
-    wp.config.quiet = True
+    quiet_warp()
     results = []
     for r in a.robots:
         shape, size, mass = TASK_FOR[r]

@@ -13,8 +13,7 @@ import os
 import sys
 import time
 
-import warp as wp
-
+from conquer_sim import quiet_warp
 from conquer_sim.check import hold_pose
 from conquer_sim.tasks import make_task
 
@@ -33,7 +32,7 @@ def main():
     p.add_argument("--timed-steps", type=int, default=500)
     p.add_argument("--out", default=None)
     a = p.parse_args()
-    wp.config.quiet = True
+    quiet_warp()
     results = []
     if a.out and os.path.exists(a.out):
         results = json.load(open(a.out))["results"]

@@ -51,9 +51,9 @@ def _quiet_warp() -> None:
     import os
 
     if not os.environ.get("CONQUER_VERBOSE"):
-        import warp as wp
+        from conquer_sim import quiet_warp
 
-        wp.config.log_level = wp.LOG_WARNING  # Warp's banner and per-module load lines (1.19: `quiet` is gone)
+        quiet_warp()
 
 
 def _cmd_train(args) -> int:

@@ -201,7 +201,9 @@ class EnvRenderer:
     def __init__(self, env, shadows: bool = True):
         import warp as wp
 
-        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # Warp 1.19: log_level replaced `quiet`
+        from . import quiet_warp
+
+        quiet_warp()
         from newton import GeoType
         from newton.sensors import SensorCamera
 

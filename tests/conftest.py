@@ -9,7 +9,7 @@ os.environ.setdefault("CONQUER_CACHE", os.path.join(os.path.dirname(__file__), "
 
 @pytest.fixture(scope="session", autouse=True)
 def quiet_warp():
-    import warp as wp
+    from conquer_sim import quiet_warp
 
-    wp.config.log_level = wp.LOG_WARNING  # Warp 1.19: `quiet` no longer silences it
+    quiet_warp()
     yield
