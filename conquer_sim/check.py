@@ -28,15 +28,18 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     `control_steps_per_s`; otherwise it comes from the checked loop. `log` (a callable taking one line) reports each
     phase as it ends, so a run cut off mid-way (a device call's time limit) still shows where its time went.
     """
-    say = log or (lambda line: None)
+    def say(line: str) -> None:
+        if log:
+            log(f"{spec.task_id} x {num_envs}: {line}")
+
     t0 = time.perf_counter()
     scene = build_scene(spec, num_envs, device=device, settings=settings)
     build_s = time.perf_counter() - t0
-    say(f"{spec.task_id} x {num_envs}: scene built in {build_s:.1f} s")
+    say(f"scene built in {build_s:.1f} s")
     t0 = time.perf_counter()
     sim = Simulator(scene, use_cuda_graph=use_cuda_graph, external_wrenches=object_force is not None)
     init_s = time.perf_counter() - t0
-    say(f"{spec.task_id} x {num_envs}: solver initialised in {init_s:.1f} s")
+    say(f"solver initialised in {init_s:.1f} s")
     dev = sim.view(sim.state_0.body_q).device
     base_ids = torch.as_tensor(scene.robot_base_ids, device=dev)
     obj_ids = torch.as_tensor(scene.object_body_ids, device=dev)
@@ -63,7 +66,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     one_step(0)
     wp.synchronize_device(sim.device)
     first_step_s = time.perf_counter() - t0
-    say(f"{spec.task_id} x {num_envs}: first control step (kernel compile, graph capture) {first_step_s:.1f} s")
+    say(f"first control step (kernel compile, graph capture) {first_step_s:.1f} s")
 
     t0 = time.perf_counter()
     for k in range(1, steps):
@@ -82,7 +85,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
             sim.reset_worlds(bad)  # no host sync: an all-false mask resets nothing
     wp.synchronize_device(sim.device)
     loop_s = time.perf_counter() - t0
-    say(f"{spec.task_id} x {num_envs}: checked run of {steps} control steps in {loop_s:.1f} s")
+    say(f"checked run of {steps} control steps in {loop_s:.1f} s")
     checked_rate = (steps - 1) * num_envs / max(loop_s, 1e-9)
     if timed_steps > 0:
         t0 = time.perf_counter()
