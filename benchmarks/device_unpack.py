@@ -24,12 +24,12 @@ class ByteRange:
 
     def __init__(self, parts: list[pathlib.Path], start: int, length: int):
         self.parts, self.pos, self.end = parts, start, start + length
+        self.sizes = [p.stat().st_size for p in parts]
 
     def read(self, n: int = -1) -> bytes:
         n = self.end - self.pos if n is None or n < 0 else min(n, self.end - self.pos)
         out, offset = bytearray(), 0
-        for p in self.parts:
-            size = p.stat().st_size
+        for p, size in zip(self.parts, self.sizes):
             if n > 0 and offset + size > self.pos:
                 with open(p, "rb") as f:
                     f.seek(self.pos - offset)
