@@ -1,7 +1,7 @@
 """Install the device machine's packages from the staging parts that have arrived so far.
 
-`benchmarks/device_parts.sh` cuts three packed blobs (the installed site directory, Warp's CPU JIT, the offline
-MiniLM embedder), laid end to end, into equal parts small enough for one device call each (the working tree plus
+`benchmarks/device_parts.sh` cuts the packed blobs (the installed site directory, an earlier machine's kernel cache
+when there is one, Warp's CPU JIT, the offline MiniLM embedder), laid end to end, into equal parts small enough for one device call each (the working tree plus
 what a call carries must stay under 64 MiB). Each call copies its part to /tmp/gw and runs this script, which
 installs every blob whose bytes are now all present and not installed yet, so the site directory is usable from
 the call that completes it on (later calls add the JIT and the embedder).
@@ -9,6 +9,7 @@ the call that completes it on (later calls add the JIT and the embedder).
 """
 import json
 import lzma
+import os
 import pathlib
 import subprocess
 import sys
@@ -47,6 +48,15 @@ def install(blob: dict, reader: ByteRange) -> None:
         tarfile.open(fileobj=reader, mode="r|xz").extractall(SITE, filter="data")
         ENV_SH.write_text(f"export PYTHONPATH={SITE}:${{PYTHONPATH:-}} PYTHONUNBUFFERED=1\n")
         check = "import warp, newton, mujoco_warp, pxr, rsl_rl.runners, tensordict; print('installed warp', warp.__version__, 'newton', newton.__version__)"
+    elif blob["kind"] == "kcache":  # an earlier machine's compiled kernels (benchmarks/device_cache.sh save)
+        kc = GW / "kc"
+        kc.mkdir(exist_ok=True)
+        with open(kc / "kcache.0", "wb") as dst:
+            while chunk := reader.read(1 << 20):
+                dst.write(chunk)
+        subprocess.run(["bash", "benchmarks/device_cache.sh", "restore", str(kc)], check=True,
+                       env={**os.environ, "PYTHONPATH": str(SITE)})  # HOME etc.: the cache dirs the runs use
+        check = "print('installed the kernel cache')"
     elif blob["kind"] == "warp-clang":
         with lzma.open(reader) as src, open(SITE / "warp" / "bin" / "warp-clang.so", "wb") as dst:
             while chunk := src.read(1 << 20):

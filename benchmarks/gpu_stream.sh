@@ -5,27 +5,32 @@
 # archive to results/gpu/<NAME> and call again until the stream is finished.
 #   LIMIT=480 bash benchmarks/gpu_stream.sh NAME [conquer stream args...]
 # The GPU image has sentence-transformers but not the MiniLM weights: stage with benchmarks/device_stage.sh and make
-# all five staging calls (q1..q5, benchmarks/device_parts.sh) before this one. A carried .device-wheels/kc (kernel
-# cache of an earlier machine, benchmarks/device_cache.sh) is restored first; KCACHE=save saves this machine's after
-# the stream (parts $OUT/kcache.*).
+# every staging call (q1..qN, benchmarks/device_parts.sh, which also carries an earlier machine's kernel cache from
+# .device-wheels/kc) before this one. KCACHE=save saves this machine's kernel cache after the stream (parts
+# $OUT/kcache.*: put them in .device-wheels/kc and rerun device_parts.sh).
+# What comes back is what the committed results need: rsl-rl's per-term console lines are left out of stream.log
+# (TensorBoard has them) and only the unfinished stage keeps a checkpoint (a finished stage's skill is its output).
 set -euo pipefail
 NAME=$1; shift
 python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || python3 -m pip install -q --no-deps -e .
 RUN="$OUT/$NAME"
-[ -d .device-wheels/kc ] && bash benchmarks/device_cache.sh restore .device-wheels/kc
 mkdir -p "$RUN"
 LIMIT=${LIMIT:-480}
 [ -d "results/gpu/$NAME" ] && cp -r "results/gpu/$NAME/." "$RUN/"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 timeout "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
-  | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model" >> "$RUN/stream.log" || true
+  | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model\|^\s*Episode_Reward/" >> "$RUN/stream.log" || true
 grep -E "^\[stream\]|Error|error" "$RUN/stream.log" | tail -20 || true  # no match must not end the call before its archive is written
-# keep the newest checkpoint of each run (the device tool returns a limited size and number of files)
+# the newest checkpoint of the unfinished stage's run only (the device tool returns a limited size, and the results
+# are carried back with every later call)
 python3 - "$RUN" <<'PY'
-import pathlib, re, sys
-for d in {p.parent for p in pathlib.Path(sys.argv[1]).rglob("model_*.pt")}:
+import json, pathlib, re, sys
+run = pathlib.Path(sys.argv[1])
+done = set(json.loads((run / "state.json").read_text())["done"]) if (run / "state.json").is_file() else set()
+for d in {p.parent for p in run.rglob("model_*.pt")}:
     cks = sorted(d.glob("model_*.pt"), key=lambda p: int(re.findall(r"\d+", p.name)[0]))
-    for p in cks[:-1]:
+    finished = d.relative_to(run).parts[1] in done if d.relative_to(run).parts[0] == "stages" else False
+    for p in cks if finished else cks[:-1]:
         p.unlink()
 PY
 tar cf "$OUT/$NAME.tar" -C "$OUT" "$NAME" && rm -rf "$RUN"

@@ -113,11 +113,12 @@ def make_vec_env(tasks, num_envs: int | None, device: str, seed: int):
 
 # --------------------------------------------------------------------------------------------------------------
 def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularizer=None,
-          compile: bool | None = None) -> dict:
+          compile: bool | None = None, copy_backbone: bool = True) -> dict:
     """Run MAPPO for `cfg`, writing the run directory; returns the summary. `regularizer` (e.g. the EWC penalty)
     gets `install(runner)` before training. `compile` (default: on CUDA) runs the actor and critic networks through
     `torch.compile`, forward and backward: their ~10^3 small kernels per minibatch are launch-bound on a GPU. It is
-    a speed setting, not part of the run's config (a run may resume with it changed)."""
+    a speed setting, not part of the run's config (a run may resume with it changed). `copy_backbone=False` leaves
+    the frozen `cfg.backbone` out of the run directory (a stream's stages share the stream's own copy)."""
     if cfg.mode not in TRAIN_MODES:
         raise ValueError(f"--mode {cfg.mode!r}: use one of {TRAIN_MODES}")
     if cfg.mode != "base" and not cfg.backbone:
@@ -133,6 +134,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
     cfg_json = cfg.to_json()
     if rank == 0:
         _prepare_out(out, cfg_json, resume)
+    if resume and world == 1 and (done := _finished_summary(out, cfg)) is not None:
+        log(f"{out} already finished its {done['iterations']} iterations; nothing to resume")
+        return done  # no envs are built (a GPU scene costs ~10-60 s to build and compile)
 
     torch.manual_seed(cfg.seed + rank)
     use_tf32(device)
@@ -154,6 +158,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         regularizer.install(runner)
     timing = {"collect_s": 0.0, "learn_s": 0.0}
     _time_iterations(runner, timing)
+    eval_envs = EvalEnvs(device)
 
     summary = _load_summary(out) if resume else None
     if resume:
@@ -176,7 +181,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
                                                 "compiled": compile})
     if rank == 0 and cfg.eval_initial and not summary["evaluations"]:
         ev = {"iteration": 0, "env_steps": 0}
-        ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed))
+        ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed, eval_envs))
         summary["evaluations"].append(ev)
         log(f"[eval] iteration 0: SR {_fmt_sr(ev)}")
     worlds = sum(e.num_envs for e in envs) * world
@@ -202,15 +207,15 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         if rank == 0:
             if cfg.eval_episodes > 0:
                 ev = {"iteration": summary["iterations"], "env_steps": summary["env_steps"]}
-                ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed))
+                ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed, eval_envs))
                 summary["evaluations"].append(ev)
                 log(f"[eval] iteration {ev['iteration']}: SR {_fmt_sr(ev)}")
             _finish_summary(summary, wall_before + time.perf_counter() - t_start)
-            _save_outputs(out, cfg, actor, critic, parent, summary)
+            _save_outputs(out, cfg, actor, critic, parent, summary, copy_backbone)
             _prune_checkpoints(out, keep=2)
     if rank == 0 and cfg.iterations == 0:  # no training: the outputs are the initial policy (e.g. a shipped theta)
         _finish_summary(summary, wall_before + time.perf_counter() - t_start)
-        _save_outputs(out, cfg, actor, critic, parent, summary)
+        _save_outputs(out, cfg, actor, critic, parent, summary, copy_backbone)
     elif rank == 0 and not summary["evaluations"] and cfg.eval_episodes > 0:  # resumed after the last iteration
         _finish_summary(summary, summary["wall_s"])
     return summary
@@ -241,6 +246,20 @@ def _prune_checkpoints(out: Path, keep: int) -> None:
 def _load_summary(out: Path) -> dict | None:
     p = out / "summary.json"
     return json.loads(p.read_text()) if p.is_file() else None
+
+
+def _finished_summary(out: Path, cfg: TrainConfig) -> dict | None:
+    """The summary of a run in `out` that has nothing left to do for `cfg` (all iterations trained, its outputs
+    written and, if `cfg` evaluates, the last evaluation made after the last iteration), else None."""
+    summary = _load_summary(out)
+    if summary is None or summary["iterations"] < cfg.iterations or not (out / "skill.safetensors").is_file():
+        return None
+    if cfg.mode == "base" and not (out / "backbone.safetensors").is_file():
+        return None
+    evs = summary["evaluations"]
+    if cfg.eval_episodes > 0 and not (evs and evs[-1]["iteration"] >= summary["iterations"]):
+        return None
+    return summary
 
 
 def compile_networks(actor, critic, obs, minibatch_rows: int | None = None, log=print) -> bool:
@@ -301,14 +320,15 @@ def _finish_summary(summary: dict, wall_s: float) -> None:
     summary["final_sr"] = evs[-1]["sr"] if evs else None
 
 
-def _save_outputs(out: Path, cfg: TrainConfig, actor, critic, parent: str, summary: dict) -> None:
+def _save_outputs(out: Path, cfg: TrainConfig, actor, critic, parent: str, summary: dict,
+                  copy_backbone: bool = True) -> None:
     info = {"tasks": list(cfg.tasks), "iterations": summary["iterations"], "env_steps": summary["env_steps"],
             "final_sr": summary["final_sr"], "seed": cfg.seed, "init_skill": cfg.init_skill}
     if cfg.mode == "base":
         h = save_backbone(out / "backbone.safetensors", actor, critic, info)
     else:
         h = parent
-        if Path(cfg.backbone).resolve() != (out / "backbone.safetensors").resolve():
+        if copy_backbone and Path(cfg.backbone).resolve() != (out / "backbone.safetensors").resolve():
             shutil.copyfile(cfg.backbone, out / "backbone.safetensors")
     save_skill(out / "skill.safetensors", actor, critic, backbone=h, info=info)
     summary["backbone_hash"] = h
@@ -331,22 +351,51 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, c - h), min(1.0, c + h))
 
 
+class EvalEnvs:
+    """Evaluation envs kept for reuse: one per (task, episodes), built at its first evaluation and `reseed`ed for
+    every later one, which then starts exactly as a freshly built env would (tests/test_train.py checks an
+    evaluation in a reused env against one in a fresh env, bit for bit on CPU). A stream evaluates each task many
+    times (row after row of R); a fresh env cost each of them a scene build, the solver's initialisation and, on a
+    GPU, a CUDA-graph capture. Eager, as a fresh evaluation env was: `torch.compile` per task shape would cost
+    more than one evaluation saves."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self._envs: dict[tuple[str, int], object] = {}
+
+    def start(self, task: str, episodes: int, seed: int):
+        """(env, first observations) of an evaluation: the reused env reseeded, or a new one."""
+        from conquer_sim.env import PushEnv
+
+        env = self._envs.get((task, episodes))
+        if env is None:
+            env = self._envs[(task, episodes)] = PushEnv(task, num_envs=episodes, device=self.device, seed=seed,
+                                                         compile=False)
+        else:
+            env.reseed(seed)
+        return env, env.reset()
+
+
 @torch.inference_mode()
-def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: bool = False) -> dict:
+def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: bool = False,
+                 envs: EvalEnvs | None = None) -> dict:
     """One episode in each of `episodes` parallel worlds with the deterministic `policy` ((B, D) -> (B, A) means,
     compact layout), starting from the states drawn with `seed`; returns successes, SR, its 95% interval and the
     mean episode return, plus per-episode motion facts (object displacement m, yaw change rad, final distance to the
-    target m, largest tilt rad, duration s, success) when `facts`."""
+    target m, largest tilt rad, duration s, success) when `facts`. `envs` reuses its env for the task (a fresh env
+    is built and dropped otherwise); the result is the same either way."""
     from conquer_sim.env import PushEnv
     from conquer_sim.mdp.math import yaw_of
 
-    # A fresh env per evaluation keeps every evaluation independent of what ran before (R_Ti = R_ii must hold
-    # exactly). A reused env drifted until stop 2 found the cause: the first observation after a reset carried the
-    # previous episode's contacts (fixed in PushEnv: `contact_stale`).
-    # eager: an evaluation is one episode long, so compiling its env (per new shape) would cost more than it saves
-    env = PushEnv(task, num_envs=episodes, device=device, seed=seed, compile=False)
+    # Every evaluation starts from the same state whatever ran before (R_Ti = R_ii must hold exactly): a fresh env,
+    # or a reused one reseeded. A reused env drifted until stop 2 found the cause: the first observation after a
+    # reset carried the previous episode's contacts (fixed in PushEnv: `contact_stale`).
+    if envs is None:
+        env = PushEnv(task, num_envs=episodes, device=device, seed=seed, compile=False)
+        obs = env.reset()
+    else:
+        env, obs = envs.start(task, episodes, seed)
     E, n = env.num_envs, env.num_robots
-    obs = env.reset()
     finished = torch.zeros(E, dtype=torch.bool, device=env.device)
     success = torch.zeros_like(finished)
     ret = torch.zeros(E, device=env.device)
@@ -372,7 +421,8 @@ def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: boo
         finished |= done
         if step % 50 == 49 and bool(finished.all()):
             break
-    env.close()
+    if envs is None:
+        env.close()
     k = int(success.sum())
     lo, hi = wilson_interval(k, E)
     out = {"sr": k / E, "successes": k, "episodes": E, "ci95": [lo, hi], "mean_return": float(ret.mean())}
@@ -386,10 +436,11 @@ def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: boo
     return out
 
 
-def evaluate_actor(actor: SAGActor, tasks, episodes: int, device: str, seed: int) -> dict:
+def evaluate_actor(actor: SAGActor, tasks, episodes: int, device: str, seed: int,
+                   envs: EvalEnvs | None = None) -> dict:
     """Held-out SR of the actor's deterministic policy on each task (its weights are used as they are)."""
     net = _compact_twin(actor).to(device).eval()
-    per_task = {t: run_episodes(net, t, episodes, device, seed) for t in tasks}
+    per_task = {t: run_episodes(net, t, episodes, device, seed, envs=envs) for t in tasks}
     return {"sr": sum(r["sr"] for r in per_task.values()) / len(per_task), "per_task": per_task}
 
 

@@ -202,6 +202,7 @@ class PushEnv:
         self.push_timer = f(E, device=dev)
         self.bad_action_steps = f((), dtype=torch.long, device=dev)
         """Control steps whose actions had a NaN/inf (counted with `check_actions="deferred"`)."""
+        self._base_mass0 = self._object_mass0 = self._object_inertia0 = None  # model values (events.apply_startup)
 
     # ------------------------------------------------------------------------------------------------------------
     def _reset_worlds(self, mask: torch.Tensor):
@@ -261,6 +262,20 @@ class PushEnv:
         """Reset every world and return the observations."""
         self._reset_worlds(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
         return self._observe_all()
+
+    def reseed(self, seed: int) -> dict:
+        """Start over exactly as a new env of the same spec and size built with `seed` would (same random
+        stream, startup events redrawn, episode statistics and counters cleared, every world reset), without
+        rebuilding the scene: on a GPU a fresh env costs a scene build, the solver's initialisation and a CUDA-graph
+        capture. Returns the first observations, as the constructor leaves them."""
+        self.generator.manual_seed(seed)
+        for buf in (self.episode_sums, self.episode_return, self._log_sums, self._log_count, self.nan_resets,
+                    self.episodes_done, self.episodes_succeeded, self.bad_action_steps):
+            buf.zero_()
+        self.object_mass.fill_(self.spec.object.mass)
+        self._closed = False
+        ev.apply_startup(self)
+        return self.reset()
 
     # ------------------------------------------------------------------------------------------------------------
     def _gather(self) -> obs_terms.PushState:

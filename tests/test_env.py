@@ -215,3 +215,36 @@ def test_compiled_step_matches_eager(task):
             assert torch.equal(info0["log"][key], info1["log"][key]), (k, key)
     assert int(envs[0].episodes_done) == int(twin.episodes_done) >= 6
     assert set(envs[0].term_names) == set(rew.WEIGHTS)
+
+
+@pytest.mark.parametrize("task", ["2d-cuboid-flat-point-mini", "2d-cuboid-flat"])
+def test_reseeded_env_replays_a_fresh_env(task):
+    """`reseed(s)` after other episodes restarts an env exactly as one built with seed s (evaluation envs are
+    reused this way, `conquer_rl.train.EvalEnvs`), startup and reset events included: every model change they make
+    is absolute, so redrawing them does not accumulate."""
+    from conquer_sim.mdp.events import EventConfig
+
+    events = EventConfig(friction_range=(0.6, 1.2), base_mass_offset_range=(-1.0, 2.0),
+                         object_mass_scale_range=(0.8, 1.3))
+    fresh, reused = (PushEnv(task, num_envs=3, seed=s, events=events, compile=False) for s in (5, 6))
+    for e in (fresh, reused):
+        e.max_episode_steps = 6  # resets (and mass redraws) inside the compared steps
+    g = torch.Generator().manual_seed(1)
+    for _ in range(8):  # the reused env has run episodes of its own
+        reused.step(torch.rand(3, reused.num_robots, reused.action_dim, generator=g) * 2 - 1)
+    obs_r = reused.reseed(5)
+    obs_f = fresh._observe_all()
+    for key in obs_f:
+        assert torch.equal(obs_f[key], obs_r[key]), key
+    for k in range(10):
+        a = torch.rand(3, fresh.num_robots, fresh.action_dim, generator=g) * 2 - 1
+        (of, rf, tf, uf, inf), (o2, r2, t2, u2, in2) = fresh.step(a), reused.step(a)
+        for key in of:
+            assert torch.equal(of[key], o2[key]), (k, key)
+        assert torch.equal(rf, r2) and torch.equal(tf, t2) and torch.equal(uf, u2), k
+        for key in inf["log"]:
+            assert torch.equal(inf["log"][key], in2["log"][key]), (k, key)
+    assert torch.equal(fresh.object_mass, reused.object_mass)
+    model_f, model_r = fresh.sim.model, reused.sim.model
+    for name in ("body_mass", "body_inertia", "shape_material_mu"):
+        assert torch.equal(fresh.sim.view(getattr(model_f, name)), reused.sim.view(getattr(model_r, name))), name

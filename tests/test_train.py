@@ -34,7 +34,7 @@ def test_run_directory_holds_everything(small_run):
     assert {"card", "wall_s", "sr_curve", "chunks"} <= set(s)
 
 
-def test_resume_continues_and_changed_config_is_refused(small_run):
+def test_resume_continues_and_changed_config_is_refused(small_run, monkeypatch):
     cfg, out, _ = small_run
     with pytest.raises(FileExistsError, match="--resume"):
         train(cfg, out)
@@ -44,6 +44,25 @@ def test_resume_continues_and_changed_config_is_refused(small_run):
     s = train(more, out, resume=True)
     assert s["iterations"] == 3 and s["env_steps"] == 3 * 8 * 8
     assert [e["iteration"] for e in s["evaluations"]] == [2, 3]
+    # resuming a finished run returns its summary without building an env (a GPU call would spend a minute on it)
+    import conquer_rl.train as train_mod
+
+    monkeypatch.setattr(train_mod, "make_vec_env", lambda *a, **k: pytest.fail("a finished run built its envs"))
+    assert train(more, out, resume=True) == s
+
+
+def test_evaluation_in_a_reused_env_equals_one_in_a_fresh_env(small_run):
+    """`EvalEnvs` (a stream's evaluations) reuses one env per task: after another policy's episodes, the same
+    evaluation gives exactly what a fresh env gives, facts included."""
+    from conquer_rl.train import EvalEnvs, load_policy, run_episodes
+
+    _, out, _ = small_run
+    policy = load_policy(str(out / "skill.safetensors"), TASK).merged_net()
+    fresh = run_episodes(policy, TASK, 6, "cpu", seed=10_000, facts=True)
+    envs = EvalEnvs("cpu")
+    other = run_episodes(lambda x: torch.ones(x.shape[0], 3), TASK, 6, "cpu", seed=3, envs=envs)
+    reused = run_episodes(policy, TASK, 6, "cpu", seed=10_000, facts=True, envs=envs)
+    assert len(envs._envs) == 1 and reused == fresh and other != fresh
 
 
 def test_eval_and_export(small_run, tmp_path, capsys):

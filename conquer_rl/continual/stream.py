@@ -4,7 +4,8 @@
 Stages: `base` (train theta on `base_tasks`, fresh or warm-started from `base_init`, then the backbone's zero-shot
 SR b_j on every task), then one stage per task i: initialise the adapter (method rule), train it with MAPPO for
 `budget` iterations, describe K rollouts, update-or-insert in the library, and evaluate every task j to fill row i
-of R (and of the task-aware matrix).
+of R (and of the task-aware matrix). A stage's skill runs on the stream's theta (`state.json`'s `backbone`, the base
+stage's `backbone.safetensors`; `conquer eval --skill ... --backbone` it).
 Each finished stage is committed to `state.json` atomically; a killed run re-runs the unfinished stage from
 scratch (its directory is removed and the library restored from the stage's backup), so a resumed run ends with
 the same library and R as an uninterrupted one with the same seed. Evaluations are memoised by content (`success_rate`).
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..mappo import MappoConfig
-from ..train import BASE_MIX, TrainConfig, card_name, load_policy, run_episodes, train, write_json
+from ..train import BASE_MIX, EvalEnvs, TrainConfig, card_name, load_policy, run_episodes, train, write_json
 from . import metrics
 
 STREAMS = {
@@ -136,7 +137,7 @@ class Stream:
             raise ValueError(f"--method {cfg.method!r}: use one of {sorted(METHODS)}")
         if cfg.base_iterations == 0 and not cfg.base_init:
             raise ValueError("--base-iterations 0 uses the --base-init backbone as theta unchanged: pass --base-init")
-        self.cfg, self.out, self.log = cfg, Path(out), log
+        self.cfg, self.out, self.log = cfg, Path(out).resolve(), log
         self.mode, self.init_rule, self.routing = METHODS[cfg.method]
         if not cfg.base_tasks:
             cfg.base_tasks = default_base_tasks(cfg.tasks) if all(t.endswith("-point-mini") for t in cfg.tasks) \
@@ -147,6 +148,7 @@ class Stream:
         self._library = None
         self._evals_path = self.out / "evals.json"
         self._evals = json.loads(self._evals_path.read_text()) if self._evals_path.is_file() else {}
+        self._eval_envs = EvalEnvs(cfg.device)
 
     @classmethod
     def open(cls, out, log=print) -> "Stream":
@@ -199,6 +201,25 @@ class Stream:
         elif lib.exists():
             shutil.copytree(lib, backup)
         return d
+
+    # paths in state.json and evals.json are relative to the run directory, so a run moves between machines (a GPU
+    # call's $OUT, a checkout's results/) and resumes or reports there; an absolute path is used as it is
+    def _rel(self, path) -> str:
+        p = Path(path).resolve()
+        return str(p.relative_to(self.out)) if p.is_relative_to(self.out) else str(p)
+
+    def _abs(self, path: str) -> str:
+        return str(self.out / path)
+
+    @property
+    def backbone(self) -> str:
+        """theta's file (the base stage's output)."""
+        return self._abs(self.state["backbone"])
+
+    def skill_of(self, task: str) -> str | None:
+        """The skill file trained on `task`, None before its stage."""
+        rel = self.state["skills"].get(task)
+        return None if rel is None else self._abs(rel)
 
     def _resumable(self, run_dir: Path) -> bool:
         return self.cfg.resume_within_stage and (run_dir / "config.json").is_file()
@@ -271,28 +292,31 @@ class Stream:
         d = self._begin("base")
         train(self._train_cfg(self.cfg.base_tasks, "base", self.cfg.base_iterations, self.cfg.base_init), d,
               log=self.log, resume=self._resumable(d))
-        self.state["backbone"] = str(d / "backbone.safetensors")
-        self.state["base_skill"] = str(d / "skill.safetensors")
-        self.state["b"] = [self.success_rate(self.state["base_skill"], t) for t in self.cfg.tasks]
+        self.state["backbone"] = self._rel(d / "backbone.safetensors")
+        self.state["base_skill"] = self._rel(d / "skill.safetensors")
+        self.state["b"] = [self.success_rate(self._abs(self.state["base_skill"]), t) for t in self.cfg.tasks]
 
     def success_rate(self, skill: str, task: str, facts: bool = False):
         """SR of a skill on a task (fixed evaluation seed); the mean return goes to `self._last_return`.
 
         An evaluation is a deterministic function of (skill bytes, backbone bytes, task, seed, episodes), so its SR
         and return are memoised in `evals.json` (written at once; a killed run keeps them): an unchanged old skill
-        is not re-simulated in every later row of R (on a GPU each evaluation builds a fresh scene and runs up to
-        1000 eager control steps). `facts` (the stage's own rollouts for the describer) always simulates."""
-        key = f"{_file_digest(skill)}|{_file_digest(self.state['backbone'])}|{task}|{self.cfg.eval_seed}|" \
+        is not re-simulated in every later row of R (on a GPU an evaluation runs up to 1000 eager control steps; its
+        env is built once per task and reused, `EvalEnvs`). `facts` (the stage's own rollouts for the describer)
+        always simulates."""
+        key = f"{_file_digest(skill)}|{_file_digest(self.backbone)}|{task}|{self.cfg.eval_seed}|" \
               f"{self.cfg.eval_episodes}"
         if not facts and key in self._evals:
             hit = self._evals[key]
             self._last_return = hit["mean_return"]
             return hit["sr"]
-        actor = load_policy(skill, task, self.state["backbone"], self.cfg.device)
+        t0 = time.perf_counter()
+        actor = load_policy(skill, task, self.backbone, self.cfg.device)
         r = run_episodes(actor.merged_net().to(self.cfg.device), task, self.cfg.eval_episodes, self.cfg.device,
-                         self.cfg.eval_seed, facts=facts)
+                         self.cfg.eval_seed, facts=facts, envs=self._eval_envs)
+        self.log(f"[eval] {task} with {self._rel(skill)}: SR {r['sr']:.3f} ({time.perf_counter() - t0:.1f} s)")
         self._last_return = r["mean_return"]
-        self._evals[key] = {"sr": r["sr"], "mean_return": r["mean_return"], "skill": str(skill), "task": task}
+        self._evals[key] = {"sr": r["sr"], "mean_return": r["mean_return"], "skill": self._rel(skill), "task": task}
         write_json(self._evals_path, self._evals)
         return r if facts else r["sr"]
 
@@ -300,13 +324,14 @@ class Stream:
         task = self.cfg.tasks[i]
         d = self._begin(f"{i:02d}-{task}")
         init, route = self._init_skill(i, d)
-        cfg = self._train_cfg([task], self.mode, self.cfg.budget, self.state["backbone"], init)
+        cfg = self._train_cfg([task], self.mode, self.cfg.budget, self.backbone, init)
         ewc = self._ewc_penalty() if self.cfg.method == "ewc" else None
-        train(cfg, d / "train", log=self.log, regularizer=ewc, resume=self._resumable(d / "train"))
+        train(cfg, d / "train", log=self.log, regularizer=ewc, resume=self._resumable(d / "train"),
+              copy_backbone=False)
         skill = str(d / "train" / "skill.safetensors")
         if self.cfg.method == "ewc":
             self._ewc_consolidate(skill, task, d)
-        self.state["skills"][task] = skill
+        self.state["skills"][task] = self._rel(skill)
         own = self.success_rate(skill, task, facts=True)
         self._own_return = own["mean_return"]
         self._library_update(i, task, skill, own, d, route)
@@ -317,7 +342,7 @@ class Stream:
         if self.init_rule == "fresh" or (self.init_rule == "retrieved" and len(self.library) == 0):
             return None, {"task": self.cfg.tasks[i], "source": None}
         if self.init_rule == "previous":
-            prev = self.state["skills"].get(self.cfg.tasks[i - 1]) if i > 0 else None
+            prev = self.skill_of(self.cfg.tasks[i - 1]) if i > 0 else None
             return prev, {"task": self.cfg.tasks[i], "source": "previous"}
         entry, dist = self.library.retrieve(self.query(self.cfg.tasks[i]))
         path = d / "init_skill.safetensors"
@@ -361,9 +386,9 @@ class Stream:
         rng = random.Random(self.cfg.seed * 1000 + i)
         row, row_task, ret_task = [], [], []
         for j, t in enumerate(self.cfg.tasks):
-            own = self.state["skills"].get(t)
+            own = self.skill_of(t)
             if self.routing == "shared":
-                sr = own_sr if j == i else self.success_rate(self.state["skills"][self.cfg.tasks[i]], t)
+                sr = own_sr if j == i else self.success_rate(self.skill_of(self.cfg.tasks[i]), t)
                 row.append(sr)
                 row_task.append(sr)
                 continue
@@ -394,7 +419,7 @@ class Stream:
     def _ewc_consolidate(self, skill: str, task: str, d: Path) -> None:
         from .baselines import consolidate_fisher
 
-        consolidate_fisher(self.out / "ewc.safetensors", skill, task, self.state["backbone"], self.cfg.ewc_decay,
+        consolidate_fisher(self.out / "ewc.safetensors", skill, task, self.backbone, self.cfg.ewc_decay,
                            self.cfg.device, seed=self.cfg.seed)
 
     def _joint_stage(self) -> None:
@@ -407,10 +432,11 @@ class Stream:
             n = min(per_round, self.cfg.budget - spent)
             for t in self.cfg.tasks:
                 run = d / f"round{r:02d}-{t}"
-                train(self._train_cfg([t], "full", n, self.state["backbone"], skill), run, log=self.log)
+                train(self._train_cfg([t], "full", n, self.backbone, skill), run, log=self.log,
+                      copy_backbone=False)
                 skill = str(run / "skill.safetensors")
             spent, r = spent + n, r + 1
-        self.state["skills"]["joint"] = skill
+        self.state["skills"]["joint"] = self._rel(skill)
         row = [self.success_rate(skill, t) for t in self.cfg.tasks]
         self.state["R"], self.state["R_task"] = [row], [row]
 

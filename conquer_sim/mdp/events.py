@@ -36,6 +36,8 @@ def _uniform(env, shape, lo, hi):
 
 
 def apply_startup(env) -> None:
+    """Draw the startup events. Repeatable (`PushEnv.reseed`): every model value is set from the model's own
+    value saved at the first call, never changed in place twice."""
     cfg, model = env.events, env.sim.model
     changed = 0
     if cfg.friction_range is not None:
@@ -49,13 +51,16 @@ def apply_startup(env) -> None:
         mass = env.sim.view(model.body_mass)
         inv = env.sim.view(model.body_inv_mass)
         ids = env.base_ids.reshape(-1)
-        mass[ids] += _uniform(env, (ids.numel(),), *cfg.base_mass_offset_range)
+        if env._base_mass0 is None:
+            env._base_mass0 = mass[ids].clone()
+        mass[ids] = env._base_mass0 + _uniform(env, (ids.numel(),), *cfg.base_mass_offset_range)
         inv[ids] = 1.0 / mass[ids]
         changed |= ModelFlags.BODY_INERTIAL_PROPERTIES
     if changed:
         env.sim.solver.notify_model_changed(changed)
-    env._object_mass0 = env.sim.view(model.body_mass)[env.object_ids].clone()
-    env._object_inertia0 = env.sim.view(model.body_inertia)[env.object_ids].clone()
+    if env._object_mass0 is None:  # the model's values, before any reset scaled them
+        env._object_mass0 = env.sim.view(model.body_mass)[env.object_ids].clone()
+        env._object_inertia0 = env.sim.view(model.body_inertia)[env.object_ids].clone()
     env.push_timer.copy_(_next_push(env))
 
 
