@@ -158,6 +158,8 @@ class BacktestReport:
     results: list[QueryResult]
     sr: dict = field(default_factory=dict)
     """(retrieved task, target task) -> SR, filled by `sr_lookup`; None where not measured."""
+    skipped_tasks: list = field(default_factory=list)
+    """Tasks whose queries were left out because the (partial) library has no skill for them."""
 
     @property
     def total(self) -> int:
@@ -183,7 +185,7 @@ class BacktestReport:
 
     def to_dict(self) -> dict:
         return {"queries_file": self.queries_file, "embedder": self.embedder, "library": self.library,
-                "total": self.total, "hits": self.hits("embedding"), "facts_hits": self.hits("facts"),
+                "skipped_tasks": self.skipped_tasks, "total": self.total, "hits": self.hits("embedding"), "facts_hits": self.hits("facts"),
                 "misses": self.misses("embedding"), "facts_misses": self.misses("facts"),
                 "results": [dict(dataclasses.asdict(r), embedding_hit=r.embedding_hit, facts_hit=r.facts_hit)
                             for r in self.results]}
@@ -195,12 +197,17 @@ class BacktestReport:
         lines = [f"| routing | self-retrieval ({Path(self.queries_file).name}, {self.embedder}) |", "|---|---|",
                  f"| embedding only | {e}/{n} = {100 * e / n:.1f}% |",
                  f"| embedding + parsed facts | {f}/{n} = {100 * f / n:.1f}% |"]
+        if self.skipped_tasks:
+            lines.append(f"\npartial library: the queries of {len(self.skipped_tasks)} tasks without a skill were "
+                         f"left out ({', '.join(self.skipped_tasks)})")
         return "\n".join(lines)
 
 
 def run_backtest(library, embedder, queries: list[tuple[str, str]] | str | os.PathLike = PROJECT_QUERIES,
-                 sr_lookup: Callable[[str, str], float | None] | None = None) -> BacktestReport:
-    """Route every query to the library's centroids (both routings); see the module docstring."""
+                 sr_lookup: Callable[[str, str], float | None] | None = None, partial: bool = False) -> BacktestReport:
+    """Route every query to the library's centroids (both routings); see the module docstring. `partial` (a
+    stream's library before its last stage) leaves out the queries of tasks the library has no skill for instead of
+    refusing them."""
     from .semantics.text import parse_task_facts
 
     qfile = str(queries) if not isinstance(queries, list) else "<list>"
@@ -213,8 +220,13 @@ def run_backtest(library, embedder, queries: list[tuple[str, str]] | str | os.Pa
     for e in library.entries():
         by_task.setdefault(e.task_id, e)
     missing = sorted({t for t, _ in queries} - set(by_task))
-    if missing:
+    if missing and partial:
+        queries = [(t, q) for t, q in queries if t in by_task]
+    elif missing:
         raise BacktestError(f"library {library.path} has no skill for tasks {missing} that the queries target")
+    if not queries:
+        raise BacktestError(f"no query targets a task that library {library.path} has a skill for "
+                            f"(it has {sorted(by_task)})")
     Q = embedder.embed([q for _, q in queries])
     results = []
     for (tid, text), q in zip(queries, Q):
@@ -225,7 +237,7 @@ def run_backtest(library, embedder, queries: list[tuple[str, str]] | str | os.Pa
         ftop, fd = ranked[0] if ranked else (top, d)
         own = float(np.linalg.norm(by_task[tid].centroid - q))
         results.append(QueryResult(tid, text, facts, top.id, top.task_id, d, own, ftop.id, ftop.task_id, fd, fallback))
-    rep = BacktestReport(qfile, embedder.name, str(library.path), results)
+    rep = BacktestReport(qfile, embedder.name, str(library.path), results, skipped_tasks=missing)
     if sr_lookup is not None:
         for routing in ("embedding", "facts"):
             for m in rep.misses(routing):

@@ -43,6 +43,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--queries", default=None, help="task_id<TAB>query file (default: the project's 42 queries)")
     s.add_argument("--scripted", action="store_true",
                    help="run on a fresh library built from scripted rollouts of the 14 tasks (in a temp directory)")
+    s.add_argument("--stream", default=None, metavar="DIR",
+                   help="run on the library of the stream run in DIR (a finished or partial one): the queries of "
+                        "tasks it has not trained are left out, and each miss shows the SRs the stream measured")
     s.add_argument("--json", action="store_true", help="print hits, total and the misses as JSON")
     s = sub.add_parser("build-scripted", help="create --library from FactsDescriber texts of scripted rollouts")
     s.add_argument("--tasks", nargs="*", default=None, help="task ids (default: the 14 canonical tasks)")
@@ -143,6 +146,12 @@ def _cmd_backtest(args) -> int:
             lib, _ = build_scripted_library(d, emb)
             rep = run_backtest(lib, emb, queries)
             rep.library = "<scripted rollouts of the 14 canonical tasks>"
+    elif args.stream:
+        from .continual.stream import Stream
+
+        stream = Stream.open(args.stream)
+        emb = _embedder_for(stream.library.embedder_name)
+        rep = run_backtest(stream.library, emb, queries, sr_lookup=stream.measured_sr, partial=True)
     else:
         lib = _open(args)
         emb = _embedder_for(lib.embedder_name)
@@ -150,7 +159,7 @@ def _cmd_backtest(args) -> int:
     if args.json:
         d = rep.to_dict()
         print(json.dumps({k: d[k] for k in ("queries_file", "embedder", "library", "hits", "total", "misses",
-                                            "facts_hits", "facts_misses")}, indent=1))
+                                            "facts_hits", "facts_misses", "skipped_tasks")}, indent=1))
         return 0
     print(rep.table())
     for routing in ("embedding", "facts"):

@@ -75,14 +75,14 @@ def test_old_adapters_stay_bit_identical(uninterrupted):
     for act in state["library_actions"]:
         if act["action"] != "insert":
             continue
-        tensors, _ = read_artifact(state["skills"][act["task"]], SKILL_FORMAT)
+        tensors, _ = read_artifact(uninterrupted / state["skills"][act["task"]], SKILL_FORMAT)
         stored = lib.load_tensors(act["entry"])
         later = [a for a in state["library_actions"] if a["entry"] == act["entry"] and a["action"] == "update"]
         if not later:
             assert set(stored) == set(tensors) and all(torch.equal(stored[k], tensors[k]) for k in tensors)
-    first_skill = state["skills"][TASKS[0]]
+    first_skill = uninterrupted / state["skills"][TASKS[0]]
     assert read_artifact(first_skill, SKILL_FORMAT)[1]["backbone_hash"] == \
-        read_artifact(state["skills"][TASKS[1]], SKILL_FORMAT)[1]["backbone_hash"]
+        read_artifact(uninterrupted / state["skills"][TASKS[1]], SKILL_FORMAT)[1]["backbone_hash"]
 
 
 def test_kill_mid_stage_then_resume_gives_the_same_library(uninterrupted, tmp_path):
@@ -97,6 +97,8 @@ def test_kill_mid_stage_then_resume_gives_the_same_library(uninterrupted, tmp_pa
     p.wait()
     state = json.loads((out / "state.json").read_text())
     assert f"01-{TASKS[1]}" not in state["done"] and "base" in state["done"]
+    cut = json.loads((out / "summary.json").read_text())  # written at every finished stage
+    assert cut["stages_done"] == 1 and cut["R"] == state["R"] and "final_sr" not in cut
     run_cli(out)  # the same command resumes
     a, b = library_snapshot(uninterrupted / "library"), library_snapshot(out / "library")
     assert set(a) == set(b)
@@ -120,7 +122,7 @@ def test_finetune_is_measured(tmp_path):
     assert s["bwt"] == pytest.approx(metrics.bwt(R))
     state = json.loads((tmp_path / "ft" / "state.json").read_text())
     # one shared policy: every stage's skill carries its own full backbone
-    assert read_artifact(state["skills"][TASKS[1]], SKILL_FORMAT)[1]["mode"] == "full"
+    assert read_artifact(tmp_path / "ft" / state["skills"][TASKS[1]], SKILL_FORMAT)[1]["mode"] == "full"
     # measured, not assumed: the last row re-evaluates the shared policy on the first task
     assert state["R"][1][0] == pytest.approx(R[1, 0])
 
@@ -133,9 +135,27 @@ def test_memoised_evaluations_equal_fresh_ones(uninterrupted):
     state = json.loads((uninterrupted / "state.json").read_text())
     old = state["skills"][TASKS[0]]  # stage 0's skill, memoised at stage 0 and read back for row 1 of R
     hit = next(v for v in evals.values() if v["skill"] == old and v["task"] == TASKS[0])
-    fresh = evaluate_skill(old, TASKS[0], episodes=4, seed=10_000, backbone=state["backbone"])
+    fresh = evaluate_skill(str(uninterrupted / old), TASKS[0], episodes=4, seed=10_000,
+                           backbone=str(uninterrupted / state["backbone"]))
     assert fresh["sr"] == hit["sr"] and fresh["mean_return"] == hit["mean_return"]
     assert state["R_task"][1][0] == state["R_task"][0][0] == hit["sr"]
+
+
+def test_a_moved_stream_reads_its_files_and_memo(uninterrupted, tmp_path, monkeypatch):
+    """state.json and evals.json name files relative to the run, so a run moved to another machine or directory (a
+    GPU call's $OUT, then results/ in a checkout) finds its skills and memoised evaluations there."""
+    import shutil
+
+    import conquer_rl.continual.stream as stream_mod
+
+    moved = tmp_path / "elsewhere" / "run"
+    shutil.copytree(uninterrupted, moved)
+    s = Stream.open(moved)
+    assert s.backbone == str(moved / "stages" / "base" / "backbone.safetensors")
+    assert s.skill_of(TASKS[0]).startswith(str(moved))
+    monkeypatch.setattr(stream_mod, "run_episodes", lambda *a, **k: pytest.fail("a memoised evaluation re-ran"))
+    assert s.success_rate(s.skill_of(TASKS[0]), TASKS[0]) == s.state["R_task"][0][0]
+    assert s.write_summary()["R"] == json.loads((uninterrupted / "summary.json").read_text())["R"]
 
 
 def test_base_stage_warm_starts_from_a_backbone(uninterrupted, tmp_path):
@@ -148,7 +168,7 @@ def test_base_stage_warm_starts_from_a_backbone(uninterrupted, tmp_path):
     cfg = dataclasses.replace(config(), seed=11, base_init=str(init), base_iterations=1)
     s = Stream(cfg, tmp_path / "warm")
     s._base_stage()
-    a, b = read_artifact(init, BACKBONE_FORMAT)[0], read_artifact(s.state["backbone"], BACKBONE_FORMAT)[0]
+    a, b = read_artifact(init, BACKBONE_FORMAT)[0], read_artifact(s.backbone, BACKBONE_FORMAT)[0]
     weights = [k for k in a if k.startswith("backbone.") and k.endswith(("weight", "bias")) and "norm" not in k]
     assert weights and max(float((a[k] - b[k]).abs().max()) for k in weights) < 0.02
     assert json.loads((tmp_path / "warm" / "stages" / "base" / "config.json").read_text())["backbone"] == str(init)
@@ -164,7 +184,7 @@ def test_zero_base_iterations_take_the_init_backbone_unchanged(uninterrupted, tm
     init = uninterrupted / "stages" / "base" / "backbone.safetensors"
     s = Stream(dataclasses.replace(config(), seed=12, base_init=str(init), base_iterations=0), tmp_path / "as-is")
     s._base_stage()
-    a, b = read_artifact(init, BACKBONE_FORMAT), read_artifact(s.state["backbone"], BACKBONE_FORMAT)
+    a, b = read_artifact(init, BACKBONE_FORMAT), read_artifact(s.backbone, BACKBONE_FORMAT)
     assert a[0].keys() == b[0].keys() and all(torch.equal(a[0][k], b[0][k]) for k in a[0])
     assert a[1]["backbone_hash"] == b[1]["backbone_hash"]
     assert len(s.state["b"]) == len(TASKS) and all(0.0 <= v <= 1.0 for v in s.state["b"])
@@ -199,3 +219,23 @@ def test_leave_one_out_transfer(uninterrupted):
     second = r["targets"][1]["candidates"][0]
     assert second["source_task"] == TASKS[0] and second["sr"] == state["R"][0][1]
     assert (uninterrupted / "transfer.json").is_file()
+
+
+def test_backtest_on_a_stream_library(uninterrupted, tmp_path, capsys):
+    """`conquer library backtest --stream DIR`: the stream's (possibly partial) library, the queries of untrained
+    tasks left out, and the SRs the stream measured (never simulated again) for the misses' comparison."""
+    from conquer_rl.cli import main as cli
+
+    q = tmp_path / "queries.tsv"
+    q.write_text(f"{TASKS[0]}\tone robot pushes a small cube to the goal on flat ground\n"
+                 f"{TASKS[1]}\ttwo robots push a long cuboid together on flat ground\n"
+                 "1d-cube-rough\tone robot pushes a cube across rough terrain\n")
+    assert cli(["library", "backtest", "--stream", str(uninterrupted), "--queries", str(q), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["total"] == 2 and out["skipped_tasks"] == ["1d-cube-rough"]
+    s = Stream.open(uninterrupted)
+    assert s.measured_sr(TASKS[0], TASKS[0]) == s.state["R_task"][0][0]
+    assert s.measured_sr(TASKS[0], TASKS[1]) == s.state["R"][0][1]  # routed to task 0's entry at stage 0
+    assert s.measured_sr("1d-cube-rough", TASKS[0]) is None
+    for m in out["misses"]:
+        assert m["sr_own"] == s.measured_sr(m["task_id"], m["task_id"])

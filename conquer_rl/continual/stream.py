@@ -180,8 +180,15 @@ class Stream:
         return state
 
     def _commit(self, stage: str) -> None:
+        """Record a finished stage (and the wall time since the last record) in state.json, then summary.json, so a
+        stream cut off in a later stage still reports the stages it finished."""
+        now = time.perf_counter()
         self.state["done"].append(stage)
+        self.state.setdefault("stage_cards", {})[stage] = card_name(self.cfg.device)
+        self.state["wall_s"] += now - self._wall_mark
+        self._wall_mark = now
         write_json(self.state_path, self.state)
+        self.write_summary()
         backup = self.out / f"library.before-{stage}"
         if backup.exists():
             shutil.rmtree(backup)
@@ -257,7 +264,7 @@ class Stream:
 
     # ---- the run -------------------------------------------------------------------------------------------------
     def run(self) -> dict:
-        t0 = time.perf_counter()
+        t0 = self._wall_mark = time.perf_counter()
         joint = self.cfg.method == "multitask"
         stages = ["base"] + (["joint"] if joint else [f"{i:02d}-{t}" for i, t in enumerate(self.cfg.tasks)])
         for k, stage in enumerate(stages):
@@ -276,8 +283,6 @@ class Stream:
             self._commit(stage)
             remaining = len(stages) - k - 1
             self.log(f"[stream] finished {stage}; ETA {remaining * (time.perf_counter() - t0) / done_now:.0f} s")
-        self.state["wall_s"] += time.perf_counter() - t0
-        write_json(self.state_path, self.state)
         return self.write_summary()
 
     def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None) -> TrainConfig:
@@ -304,8 +309,7 @@ class Stream:
         is not re-simulated in every later row of R (on a GPU an evaluation runs up to 1000 eager control steps; its
         env is built once per task and reused, `EvalEnvs`). `facts` (the stage's own rollouts for the describer)
         always simulates."""
-        key = f"{_file_digest(skill)}|{_file_digest(self.backbone)}|{task}|{self.cfg.eval_seed}|" \
-              f"{self.cfg.eval_episodes}"
+        key = self._eval_key(skill, task)
         if not facts and key in self._evals:
             hit = self._evals[key]
             self._last_return = hit["mean_return"]
@@ -319,6 +323,25 @@ class Stream:
         self._evals[key] = {"sr": r["sr"], "mean_return": r["mean_return"], "skill": self._rel(skill), "task": task}
         write_json(self._evals_path, self._evals)
         return r if facts else r["sr"]
+
+    def _eval_key(self, skill: str, task: str) -> str:
+        return f"{_file_digest(skill)}|{_file_digest(self.backbone)}|{task}|{self.cfg.eval_seed}|" \
+               f"{self.cfg.eval_episodes}"
+
+    def measured_sr(self, source_task: str, task: str) -> float | None:
+        """The SR this stream measured for the library entry of `source_task` (its current revision, as routing
+        evaluated it) on `task`, or for `task`'s own skill when the two are the same; None if it never ran that
+        evaluation (nothing is simulated here)."""
+        if source_task == task and self.skill_of(task):
+            skill = Path(self.skill_of(task))
+        else:
+            entry_id = self.state.get("entry_of_task", {}).get(source_task)
+            if entry_id is None:
+                return None
+            entry = self.library.get(entry_id)
+            skill = self.out / "stages" / "routing" / f"{entry.id}-r{entry.revision}.safetensors"
+        hit = self._evals.get(self._eval_key(str(skill), task)) if skill.is_file() else None
+        return None if hit is None else hit["sr"]
 
     def _task_stage(self, i: int) -> None:
         task = self.cfg.tasks[i]
@@ -446,7 +469,8 @@ class Stream:
         R = np.array(st["R"], dtype=float)
         b = np.array(st["b"] or [0.0] * len(cfg.tasks), dtype=float)
         summary = {"stream": cfg.stream, "method": cfg.method, "seed": cfg.seed, "budget": cfg.budget,
-                   "card": st["card"], "task_ids": list(cfg.tasks), "R": st["R"], "R_task_aware": st["R_task"],
+                   "card": ", ".join(dict.fromkeys(st.get("stage_cards", {}).values())) or st["card"],
+                   "stage_cards": st.get("stage_cards", {}), "task_ids": list(cfg.tasks), "R": st["R"], "R_task_aware": st["R_task"],
                    "return_task_aware": st.get("return_task", []),
                    "b": st["b"], "stages_done": len(st["R"]), "base_tasks": list(cfg.base_tasks),
                    "base_iterations": cfg.base_iterations, "base_init": cfg.base_init, "library": "library",
