@@ -21,10 +21,11 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 timeout "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
   | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model\|^\s*Episode_Reward/" >> "$RUN/stream.log" || true
 grep -E "^\[stream\]|Error|error" "$RUN/stream.log" | tail -20 || true  # no match must not end the call before its archive is written
-# the newest checkpoint of the unfinished stage's run only (the device tool returns a limited size, and the results
-# are carried back with every later call)
+# what a resumed stream needs and the results keep, no more (the device tool returns a limited size, and the results
+# are carried with every later call): the newest checkpoint of the unfinished stage only, no copy of a retrieved
+# skill once its stage is finished, no stages/routing/ (the stream regenerates those files byte for byte)
 python3 - "$RUN" <<'PY'
-import json, pathlib, re, sys
+import json, pathlib, re, shutil, sys
 run = pathlib.Path(sys.argv[1])
 done = set(json.loads((run / "state.json").read_text())["done"]) if (run / "state.json").is_file() else set()
 for d in {p.parent for p in run.rglob("model_*.pt")}:
@@ -32,6 +33,10 @@ for d in {p.parent for p in run.rglob("model_*.pt")}:
     finished = d.relative_to(run).parts[1] in done if d.relative_to(run).parts[0] == "stages" else False
     for p in cks if finished else cks[:-1]:
         p.unlink()
+for p in run.glob("stages/*/init_skill.safetensors"):
+    if p.parent.name in done:
+        p.unlink()
+shutil.rmtree(run / "stages" / "routing", ignore_errors=True)
 PY
 tar cf "$OUT/$NAME.tar" -C "$OUT" "$NAME" && rm -rf "$RUN"
 if [ "${KCACHE:-}" = save ]; then bash benchmarks/device_cache.sh save; fi

@@ -14,7 +14,6 @@ the same library and R as an uninterrupted one with the same seed. Evaluations a
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import random
@@ -111,9 +110,13 @@ class StreamConfig:
         return d
 
 
-def _file_digest(path) -> str:
-    """SHA-256 (16 hex) of a file's bytes."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+def _content_digest(path, fmt: str) -> str:
+    """16 hex of the content hash of an artifact's tensors (checked against them on reading). Not of the file's
+    bytes: safetensors writes its metadata in a random order, so a skill file rewritten from the library (a routing
+    file) has other bytes for the same skill."""
+    from ..skills import read_artifact
+
+    return read_artifact(path, fmt)[1]["content_sha256"][:16]
 
 
 def default_base_tasks(tasks) -> tuple[str, ...]:
@@ -149,6 +152,7 @@ class Stream:
         self._evals_path = self.out / "evals.json"
         self._evals = json.loads(self._evals_path.read_text()) if self._evals_path.is_file() else {}
         self._eval_envs = EvalEnvs(cfg.device)
+        self._wall_mark = time.perf_counter()
 
     @classmethod
     def open(cls, out, log=print) -> "Stream":
@@ -168,6 +172,13 @@ class Stream:
             state = json.loads(self.state_path.read_text())
             changed = {k: (state["config"].get(k), v) for k, v in cfg_json.items()
                        if state["config"].get(k) != v and k != "device"}
+            old_it, new_it = changed.pop("base_iterations", (None, None))
+            if new_it is not None and (changed or "base" in state["done"] or new_it < old_it):
+                changed["base_iterations"] = (old_it, new_it)
+            elif new_it is not None:  # more base training while the base stage is unfinished: it continues
+                self.log(f"[stream] base training raised from {old_it} to {new_it} iterations (base stage unfinished)")
+                state["config"]["base_iterations"] = new_it
+                write_json(self.state_path, state)
             if changed:
                 raise ValueError(f"{self.out} holds a stream run with another config; refusing to resume: "
                                  + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in changed.items())
@@ -304,7 +315,7 @@ class Stream:
     def success_rate(self, skill: str, task: str, facts: bool = False):
         """SR of a skill on a task (fixed evaluation seed); the mean return goes to `self._last_return`.
 
-        An evaluation is a deterministic function of (skill bytes, backbone bytes, task, seed, episodes), so its SR
+        An evaluation is a deterministic function of (skill tensors, backbone tensors, task, seed, episodes), so its SR
         and return are memoised in `evals.json` (written at once; a killed run keeps them): an unchanged old skill
         is not re-simulated in every later row of R (on a GPU an evaluation runs up to 1000 eager control steps; its
         env is built once per task and reused, `EvalEnvs`). `facts` (the stage's own rollouts for the describer)
@@ -325,8 +336,10 @@ class Stream:
         return r if facts else r["sr"]
 
     def _eval_key(self, skill: str, task: str) -> str:
-        return f"{_file_digest(skill)}|{_file_digest(self.backbone)}|{task}|{self.cfg.eval_seed}|" \
-               f"{self.cfg.eval_episodes}"
+        from ..skills import BACKBONE_FORMAT, SKILL_FORMAT
+
+        return (f"{_content_digest(skill, SKILL_FORMAT)}|{_content_digest(self.backbone, BACKBONE_FORMAT)}|{task}|"
+                f"{self.cfg.eval_seed}|{self.cfg.eval_episodes}")
 
     def measured_sr(self, source_task: str, task: str) -> float | None:
         """The SR this stream measured for the library entry of `source_task` (its current revision, as routing
@@ -338,8 +351,7 @@ class Stream:
             entry_id = self.state.get("entry_of_task", {}).get(source_task)
             if entry_id is None:
                 return None
-            entry = self.library.get(entry_id)
-            skill = self.out / "stages" / "routing" / f"{entry.id}-r{entry.revision}.safetensors"
+            skill = self.routing_file(self.library.get(entry_id))
         hit = self._evals.get(self._eval_key(str(skill), task)) if skill.is_file() else None
         return None if hit is None else hit["sr"]
 
@@ -372,6 +384,15 @@ class Stream:
         self.write_entry_skill(entry, path)
         return str(path), {"task": self.cfg.tasks[i], "source": entry.id, "source_task": entry.task_id,
                            "distance": float(dist)}
+
+    def routing_file(self, entry) -> Path:
+        """The skill file of a library entry's current revision that routing evaluates (`stages/routing/`), written
+        from the library when missing: the bytes are a function of the entry, so a regenerated file has the digest
+        its memoised evaluations were keyed by (gpu_stream.sh leaves the folder out of the results it returns)."""
+        path = self.out / "stages" / "routing" / f"{entry.id}-r{entry.revision}.safetensors"
+        if not path.exists():
+            self.write_entry_skill(entry, path)
+        return path
 
     def write_entry_skill(self, entry, path: Path) -> None:
         from ..skills import write_skill_file
@@ -423,9 +444,7 @@ class Stream:
                 continue
             entries = self.library.entries()
             entry = rng.choice(entries) if self.routing == "random" else self.library.retrieve(self.query(t))[0]
-            path = self.out / "stages" / "routing" / f"{entry.id}-r{entry.revision}.safetensors"
-            if not path.exists():
-                self.write_entry_skill(entry, path)
+            path = self.routing_file(entry)
             same = own is not None and entry.id == self.state["entry_of_task"].get(t)
             row.append(task_sr if same and entry.metadata.get("task_id") == t else self.success_rate(str(path), t))
         self.state["R"].append(row)

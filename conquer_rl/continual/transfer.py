@@ -25,9 +25,7 @@ def leave_one_out(stream_dir, top_k: int = 3, log=print) -> dict:
         ranked = [(e, d) for e, d in lib.rank(q) if e.id != own[task]]
         rows = []
         for e, d in ranked:
-            path = Path(stream_dir) / "stages" / "routing" / f"{e.id}-r{e.revision}.safetensors"
-            if not path.exists():
-                stream.write_entry_skill(e, path)
+            path = stream.routing_file(e)
             rows.append({"entry": e.id, "source_task": e.task_id, "distance": float(d),
                          "sr": stream.success_rate(str(path), task)})
         top, rest = rows[:top_k], rows[top_k:]
