@@ -110,6 +110,19 @@ def test_kill_mid_stage_then_resume_gives_the_same_library(uninterrupted, tmp_pa
     assert sa["R"] == sb["R"] and sa["R_task_aware"] == sb["R_task_aware"]
 
 
+def test_a_stage_killed_after_its_first_library_write_is_undone(tmp_path):
+    """The first task stage starts before any library exists; killed after its insert, the re-run stage must start
+    from no library again (it used to keep the insert and update it, a second revision of the same skill)."""
+    s = Stream(config(), tmp_path / "first")
+    s._base_stage()
+    s._commit("base")
+    s._task_stage(0)  # trained, inserted, row evaluated: killed before `_commit`
+    assert len(SkillLibrary.open(tmp_path / "first" / "library")) == 1
+    again = Stream(config(), tmp_path / "first")
+    again._begin(f"00-{TASKS[0]}")
+    assert not (tmp_path / "first" / "library").exists()
+
+
 def test_changed_config_refuses_to_resume(uninterrupted):
     with pytest.raises(ValueError, match="budget was 2, now 3"):
         Stream(config(budget=3), uninterrupted)

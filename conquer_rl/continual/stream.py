@@ -211,13 +211,18 @@ class Stream:
             shutil.rmtree(d)
         backup = self.out / f"library.before-{stage}"
         lib = self.out / "library"
+        absent = backup / "NO_LIBRARY"  # the stage began before any library existed
         if backup.exists():  # killed mid-stage: undo its library writes
             if lib.exists():
                 shutil.rmtree(lib)
-            shutil.copytree(backup, lib)
+            if not absent.exists():
+                shutil.copytree(backup, lib)
             self._library = None
         elif lib.exists():
             shutil.copytree(lib, backup)
+        else:
+            backup.mkdir(parents=True)
+            absent.touch()
         return d
 
     # paths in state.json and evals.json are relative to the run directory, so a run moves between machines (a GPU
