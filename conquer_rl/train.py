@@ -356,8 +356,8 @@ class EvalEnvs:
     every later one, which then starts exactly as a freshly built env would (tests/test_train.py checks an
     evaluation in a reused env against one in a fresh env, bit for bit on CPU). A stream evaluates each task many
     times (row after row of R); a fresh env cost each of them a scene build, the solver's initialisation and, on a
-    GPU, a CUDA-graph capture. Eager, as a fresh evaluation env was: `torch.compile` per task shape would cost
-    more than one evaluation saves."""
+    GPU, a CUDA-graph capture. Eager, as fresh evaluation envs were (whether compiling a reused env's torch work
+    pays back over a stream's evaluations of a task is not measured yet)."""
 
     def __init__(self, device: str):
         self.device = device
