@@ -110,17 +110,22 @@ def test_kill_mid_stage_then_resume_gives_the_same_library(uninterrupted, tmp_pa
     assert sa["R"] == sb["R"] and sa["R_task_aware"] == sb["R_task_aware"]
 
 
-def test_a_stage_killed_after_its_first_library_write_is_undone(tmp_path):
+def test_a_stage_killed_after_its_first_library_write_is_undone(uninterrupted, tmp_path):
     """The first task stage starts before any library exists; killed after its insert, the re-run stage must start
     from no library again (it used to keep the insert and update it, a second revision of the same skill)."""
-    s = Stream(config(), tmp_path / "first")
-    s._base_stage()
-    s._commit("base")
-    s._task_stage(0)  # trained, inserted, row evaluated: killed before `_commit`
-    assert len(SkillLibrary.open(tmp_path / "first" / "library")) == 1
-    again = Stream(config(), tmp_path / "first")
-    again._begin(f"00-{TASKS[0]}")
-    assert not (tmp_path / "first" / "library").exists()
+    import shutil
+
+    run = tmp_path / "first"
+    shutil.copytree(uninterrupted, run, ignore=shutil.ignore_patterns("library"))
+    stage = f"00-{TASKS[0]}"
+    Stream.open(run)._begin(stage)  # the stage starts with no library ...
+    shutil.copytree(uninterrupted / "library", run / "library")  # ... writes one, and is killed before `_commit`
+    Stream.open(run)._begin(stage)  # the re-run
+    assert not (run / "library").exists()
+    s = Stream.open(run)
+    s._begin(stage)
+    s._commit(stage)  # a finished stage drops its backup
+    assert not (run / f"library.before-{stage}").exists()
 
 
 def test_changed_config_refuses_to_resume(uninterrupted):
@@ -173,12 +178,13 @@ def test_a_moved_stream_reads_its_files_and_memo(uninterrupted, tmp_path, monkey
     assert s.write_summary()["R"] == json.loads((uninterrupted / "summary.json").read_text())["R"]
 
 
-def test_base_stage_warm_starts_from_a_backbone(uninterrupted, tmp_path):
+def test_base_stage_warm_starts_from_a_backbone(uninterrupted, tmp_path, monkeypatch):
     """`base_init`: theta starts from the given backbone (another seed's fresh theta would be far from it)."""
     import dataclasses
 
     from conquer_rl.skills import BACKBONE_FORMAT
 
+    monkeypatch.setattr(Stream, "success_rate", lambda self, skill, task: 0.0)  # b is not what this checks
     init = uninterrupted / "stages" / "base" / "backbone.safetensors"
     cfg = dataclasses.replace(config(), seed=11, base_init=str(init), base_iterations=1)
     s = Stream(cfg, tmp_path / "warm")
@@ -207,11 +213,12 @@ def test_zero_base_iterations_take_the_init_backbone_unchanged(uninterrupted, tm
         Stream(dataclasses.replace(config(), base_iterations=0), tmp_path / "refused")
 
 
-def test_gpu_style_stage_writes_its_summary_at_every_checkpoint(tmp_path):
+def test_gpu_style_stage_writes_its_summary_at_every_checkpoint(tmp_path, monkeypatch):
     """With `resume_within_stage` (GPU streams) a stage's training is chunked at its checkpoints, so a stage spread
     over several device calls keeps complete timing in its summary."""
     import dataclasses
 
+    monkeypatch.setattr(Stream, "success_rate", lambda self, skill, task: 0.0)  # b is not what this checks
     cfg = dataclasses.replace(config(), resume_within_stage=True,
                               mappo=MappoConfig(num_steps_per_env=8, learning_rate=1e-3, save_interval=1))
     Stream(cfg, tmp_path / "gpu-style")._base_stage()
@@ -219,13 +226,14 @@ def test_gpu_style_stage_writes_its_summary_at_every_checkpoint(tmp_path):
     assert [c["iterations"] for c in summary["chunks"]] == [[0, 1], [1, 2]] and summary["evaluations"] == []
 
 
-def test_base_training_may_grow_until_the_base_stage_is_finished(tmp_path):
+def test_base_training_may_grow_until_the_base_stage_is_finished(tmp_path, monkeypatch):
     """A stream whose base stage is unfinished resumes with more `base_iterations` (its theta trains on from its
     checkpoint); once the stage is finished, or with fewer iterations, the changed config is refused."""
     import dataclasses
 
     cfg = dataclasses.replace(config(), base_iterations=1, resume_within_stage=True,
                               mappo=MappoConfig(num_steps_per_env=8, learning_rate=1e-3, save_interval=1))
+    monkeypatch.setattr(Stream, "success_rate", lambda self, skill, task: 0.0)  # b is not what this checks
     Stream(cfg, tmp_path / "grow")._base_stage()  # trained, but not committed (as a device call cut off in b)
     more = dataclasses.replace(cfg, base_iterations=2)
     s = Stream(more, tmp_path / "grow")
