@@ -17,7 +17,7 @@ PART_BYTES=${PART_BYTES:-$(( 64 * 1048576 - tree - ${HEADROOM:-6000000} ))}
 T=$(mktemp -d)
 order=(site.tar.xz warp-clang.so.xz minilm.tar.xz); kinds=(site warp-clang tree)
 if ls "$DW"/kc/kcache.* >/dev/null 2>&1; then  # one blob of the cache's parts, installed right after the site
-  cat "$DW"/kc/kcache.* > "$T/kcache.xz"; cp "$T/kcache.xz" "$BLOBS/kcache.xz"
+  cat "$DW"/kc/kcache.* > "$BLOBS/kcache.xz"
   order=(site.tar.xz kcache.xz warp-clang.so.xz minilm.tar.xz); kinds=(site kcache warp-clang tree)
 else
   rm -f "$BLOBS/kcache.xz"

@@ -185,7 +185,8 @@ class BacktestReport:
 
     def to_dict(self) -> dict:
         return {"queries_file": self.queries_file, "embedder": self.embedder, "library": self.library,
-                "skipped_tasks": self.skipped_tasks, "total": self.total, "hits": self.hits("embedding"), "facts_hits": self.hits("facts"),
+                "skipped_tasks": self.skipped_tasks, "total": self.total, "hits": self.hits("embedding"),
+                "facts_hits": self.hits("facts"),
                 "misses": self.misses("embedding"), "facts_misses": self.misses("facts"),
                 "results": [dict(dataclasses.asdict(r), embedding_hit=r.embedding_hit, facts_hit=r.facts_hit)
                             for r in self.results]}

@@ -136,7 +136,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         _prepare_out(out, cfg_json, resume)
     if resume and world == 1 and (done := _finished_summary(out, cfg)) is not None:
         log(f"{out} already finished its {done['iterations']} iterations; nothing to resume")
-        return done  # no envs are built (a GPU scene costs ~10-60 s to build and compile)
+        return done  # no envs are built (building and compiling them is the slow start of a GPU call)
 
     torch.manual_seed(cfg.seed + rank)
     use_tf32(device)

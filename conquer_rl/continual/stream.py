@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..mappo import MappoConfig
+from ..skills import BACKBONE_FORMAT, SKILL_FORMAT, read_artifact, write_skill_file
 from ..train import BASE_MIX, EvalEnvs, TrainConfig, card_name, load_policy, run_episodes, train, write_json
 from . import metrics
 
@@ -114,8 +115,6 @@ def _content_digest(path, fmt: str) -> str:
     """16 hex of the content hash of an artifact's tensors (checked against them on reading). Not of the file's
     bytes: safetensors writes its metadata in a random order, so a skill file rewritten from the library (a routing
     file) has other bytes for the same skill."""
-    from ..skills import read_artifact
-
     return read_artifact(path, fmt)[1]["content_sha256"][:16]
 
 
@@ -341,8 +340,6 @@ class Stream:
         return r if facts else r["sr"]
 
     def _eval_key(self, skill: str, task: str) -> str:
-        from ..skills import BACKBONE_FORMAT, SKILL_FORMAT
-
         return (f"{_content_digest(skill, SKILL_FORMAT)}|{_content_digest(self.backbone, BACKBONE_FORMAT)}|{task}|"
                 f"{self.cfg.eval_seed}|{self.cfg.eval_episodes}")
 
@@ -392,16 +389,14 @@ class Stream:
 
     def routing_file(self, entry) -> Path:
         """The skill file of a library entry's current revision that routing evaluates (`stages/routing/`), written
-        from the library when missing: the bytes are a function of the entry, so a regenerated file has the digest
-        its memoised evaluations were keyed by (gpu_stream.sh leaves the folder out of the results it returns)."""
+        from the library when missing (gpu_stream.sh leaves the folder out of the results it returns). A rewritten
+        file holds the same tensors, hence the same memo key (`_content_digest`), though not the same bytes."""
         path = self.out / "stages" / "routing" / f"{entry.id}-r{entry.revision}.safetensors"
         if not path.exists():
             self.write_entry_skill(entry, path)
         return path
 
     def write_entry_skill(self, entry, path: Path) -> None:
-        from ..skills import write_skill_file
-
         path.parent.mkdir(parents=True, exist_ok=True)
         write_skill_file(path, self.library.load_tensors(entry.id), entry.metadata["skill_meta"])
 
@@ -409,7 +404,6 @@ class Stream:
         from conquer_sim.tasks import get_task
 
         from ..semantics.describer import RolloutFacts, describe_skill
-        from ..skills import SKILL_FORMAT, read_artifact
 
         spec = get_task(task)
         rollouts = [RolloutFacts.from_spec(spec, **f) for f in own["facts"]]
@@ -494,7 +488,8 @@ class Stream:
         b = np.array(st["b"] or [0.0] * len(cfg.tasks), dtype=float)
         summary = {"stream": cfg.stream, "method": cfg.method, "seed": cfg.seed, "budget": cfg.budget,
                    "card": ", ".join(dict.fromkeys(st.get("stage_cards", {}).values())) or st["card"],
-                   "stage_cards": st.get("stage_cards", {}), "task_ids": list(cfg.tasks), "R": st["R"], "R_task_aware": st["R_task"],
+                   "stage_cards": st.get("stage_cards", {}), "task_ids": list(cfg.tasks), "R": st["R"],
+                   "R_task_aware": st["R_task"],
                    "return_task_aware": st.get("return_task", []),
                    "b": st["b"], "stages_done": len(st["R"]), "base_tasks": list(cfg.base_tasks),
                    "base_iterations": cfg.base_iterations, "base_init": cfg.base_init, "library": "library",
