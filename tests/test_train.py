@@ -133,11 +133,12 @@ def test_multitask_batch_pads_team_sizes():
 
 def test_point_policy_learns_on_cpu(tmp_path):
     """A few minutes of MAPPO on 2 cores must beat the untrained policy's held-out return by a clear margin.
-    (CPU settings: 24-step rollouts, lr 1e-3 and initial std 0.5 instead of the paper's 48 / 3e-4 / 1.0, to fit
-    the test budget. Measured gains at 80 iterations: 3.2 and 4.8 (two seeds); at 40 iterations the gain ranged
-    from 0.6 to 4.6 run to run, too thin for a 1.5 margin.)"""
-    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=128, iterations=80, eval_episodes=32, eval_initial=True,
-                      mappo=MappoConfig(num_steps_per_env=24, learning_rate=1e-3, init_std=0.5, save_interval=1000))
+    (CPU settings: 256 worlds x 12-step rollouts, lr 1e-3 and initial std 0.5 instead of the paper's 48 steps /
+    3e-4 / 1.0, to fit the test budget: a CPU step costs about the same for 128 or 256 worlds, so the same samples
+    in half the steps. Measured gains at 80 iterations: 5.5 and 4.8 (seeds 0 and 1, 165-173 s on 2 cores; 128 x 24
+    took 225 s for gains of 3.2-4.8); at 60 iterations seed 1 gained only 2.0, too thin for a 1.5 margin.)"""
+    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=256, iterations=80, eval_episodes=32, eval_initial=True,
+                      mappo=MappoConfig(num_steps_per_env=12, learning_rate=1e-3, init_std=0.5, save_interval=1000))
     s = train(cfg, tmp_path / "learn")
     before, after = s["evaluations"][0], s["evaluations"][-1]
     r0 = before["per_task"][TASK]["mean_return"]
