@@ -9,12 +9,15 @@ lazily so that `conquer --help` stays instant.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import re
 import shutil
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -190,7 +193,12 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         start_it = runner.current_learning_iteration
         n = min(chunk, cfg.iterations - start_it)
         t0 = time.perf_counter()
-        runner.learn(n)
+        stopped = None
+        try:
+            with _stop_on_sigterm(runner):
+                runner.learn(n)
+        except StopRequested as stop:  # the chunk ends early, its iterations done so far are kept as any chunk's
+            stopped, n = stop, stop.iteration + 1 - start_it
         if str(device).startswith("cuda"):
             torch.cuda.synchronize()
         dt = time.perf_counter() - t0
@@ -205,7 +213,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
             * worlds / dt, "collect_s": timing["collect_s"], "learn_s": timing["learn_s"]})
         timing.update(collect_s=0.0, learn_s=0.0)
         if rank == 0:
-            if cfg.eval_episodes > 0:
+            if cfg.eval_episodes > 0 and stopped is None:
                 ev = {"iteration": summary["iterations"], "env_steps": summary["env_steps"]}
                 ev.update(evaluate_actor(actor, cfg.tasks, cfg.eval_episodes, device, cfg.eval_seed, eval_envs))
                 summary["evaluations"].append(ev)
@@ -213,6 +221,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
             _finish_summary(summary, wall_before + time.perf_counter() - t_start)
             _save_outputs(out, cfg, actor, critic, parent, summary, copy_backbone)
             _prune_checkpoints(out, keep=2)
+        if stopped is not None:
+            log(f"{stopped}: checkpoint and outputs saved, rerun with --resume to continue")
+            raise stopped
     if rank == 0 and cfg.iterations == 0:  # no training: the outputs are the initial policy (e.g. a shipped theta)
         _finish_summary(summary, wall_before + time.perf_counter() - t_start)
         _save_outputs(out, cfg, actor, critic, parent, summary, copy_backbone)
@@ -284,6 +295,48 @@ def compile_networks(actor, critic, obs, minibatch_rows: int | None = None, log=
     finally:
         actor.zero_grad(set_to_none=True)
         critic.zero_grad(set_to_none=True)
+
+
+class StopRequested(SystemExit):
+    """SIGTERM reached training (`timeout`, a scheduler, the device tool's call limit): raised once the iteration
+    in flight is finished and checkpointed, and the process exits with status 143 as a default-handled SIGTERM
+    would, having lost no finished iteration (a kill lost every iteration since the last save interval)."""
+
+    def __init__(self, iteration: int):
+        super().__init__(143)
+        self.iteration = iteration
+
+    def __str__(self) -> str:
+        return f"stopped by SIGTERM after iteration {self.iteration}"
+
+
+@contextlib.contextmanager
+def _stop_on_sigterm(runner: ConquerRunner):
+    """While `runner.learn` runs: a SIGTERM ends training after the current iteration with a checkpoint
+    `model_<it>.pt` (rank 0) and `StopRequested`. Signal handlers can only be set in the main thread; elsewhere
+    SIGTERM keeps its handler."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    requested = []
+    previous = signal.signal(signal.SIGTERM, lambda *_: requested.append(True))
+    log = runner.logger.log
+
+    def log_then_stop(**kw):
+        result = log(**kw)
+        if requested:
+            if runner.logger.writer is not None:
+                runner.save(os.path.join(runner.logger.log_dir, f"model_{kw['it']}.pt"))
+                runner.logger.writer.flush()
+            raise StopRequested(kw["it"])
+        return result
+
+    runner.logger.log = log_then_stop
+    try:
+        yield
+    finally:
+        runner.logger.log = log
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _time_iterations(runner: ConquerRunner, timing: dict) -> None:

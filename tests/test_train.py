@@ -51,6 +51,41 @@ def test_resume_continues_and_changed_config_is_refused(small_run, monkeypatch):
     assert train(more, out, resume=True) == s
 
 
+def test_sigterm_ends_training_after_the_iteration_checkpointed_and_resumable(tmp_path, monkeypatch):
+    """SIGTERM during training (the device tool's call limit sends one through `timeout`) ends the run after the
+    iteration in flight with exit status 143: that iteration checkpointed and counted, the outputs written, the
+    previous handler back, and --resume continues from the next iteration."""
+    import os
+    import signal
+
+    import conquer_rl.train as train_mod
+
+    original = train_mod.ConquerRunner._log_iteration
+
+    def log_then_signal(self, *args, **kwargs):
+        result = original(self, *args, **kwargs)
+        if kwargs["it"] == 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return result
+
+    monkeypatch.setattr(train_mod.ConquerRunner, "_log_iteration", log_then_signal)
+    before = signal.getsignal(signal.SIGTERM)
+    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=4, iterations=4, eval_episodes=0,
+                      mappo=MappoConfig(num_steps_per_env=4, save_interval=100))
+    out = tmp_path / "stopped"
+    with pytest.raises(SystemExit) as stop:
+        train(cfg, out)
+    assert stop.value.code == 143 and signal.getsignal(signal.SIGTERM) is before
+    s = json.loads((out / "summary.json").read_text())
+    assert s["iterations"] == 2 and s["env_steps"] == 2 * 4 * 4
+    assert (out / "model_1.pt").is_file() and (out / "skill.safetensors").is_file()
+    monkeypatch.undo()
+    lines = []
+    s = train(cfg, out, resume=True, log=lines.append)
+    assert "resuming" in lines[0] and "(iteration 2)" in lines[0], lines
+    assert s["iterations"] == 4 and s["env_steps"] == 4 * 4 * 4
+
+
 def test_evaluation_in_a_reused_env_equals_one_in_a_fresh_env(small_run):
     """`EvalEnvs` (a stream's evaluations) reuses one env per task: after another policy's episodes, the same
     evaluation gives exactly what a fresh env gives, facts included."""
