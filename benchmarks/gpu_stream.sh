@@ -2,8 +2,8 @@
 # Resumable GPU call of `conquer stream` for the device tool (like gpu_train.sh): the stream directory lives in the
 # repository under results/gpu/<NAME>; the call copies it under $OUT, continues the stream (an interrupted stage
 # resumes from its last checkpoint), stops itself after LIMIT seconds and returns one archive (the SIGTERM of
-# `timeout` ends a training stage after the iteration in flight, checkpointed: no finished iteration is lost). Commit the extracted
-# archive to results/gpu/<NAME> and call again until the stream is finished.
+# `timeout` ends a training stage after the iteration in flight, checkpointed: no finished iteration is lost).
+# Commit the extracted archive to results/gpu/<NAME> and call again until the stream is finished.
 #   LIMIT=480 bash benchmarks/gpu_stream.sh NAME [conquer stream args...]
 # The GPU image has sentence-transformers but not the MiniLM weights: stage with benchmarks/device_stage.sh and make
 # every staging call (q1..qN, benchmarks/device_parts.sh, which also carries an earlier machine's kernel cache from
