@@ -188,6 +188,11 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         summary["evaluations"].append(ev)
         log(f"[eval] iteration 0: SR {_fmt_sr(ev)}")
     worlds = sum(e.num_envs for e in envs) * world
+    if (uncounted := runner.current_learning_iteration - summary["iterations"]) > 0:
+        # the checkpoint is newer than the summary: rsl-rl also saves at the first iteration of a chunk (`it %
+        # save_interval == 0`), so a run killed later in that chunk trained iterations no chunk has counted yet
+        summary["iterations"] += uncounted
+        summary["env_steps"] += uncounted * cfg.mappo.num_steps_per_env * worlds
     chunk = cfg.eval_every or cfg.iterations
     while runner.current_learning_iteration < cfg.iterations:
         start_it = runner.current_learning_iteration

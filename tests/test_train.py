@@ -86,6 +86,32 @@ def test_sigterm_ends_training_after_the_iteration_checkpointed_and_resumable(tm
     assert s["iterations"] == 4 and s["env_steps"] == 4 * 4 * 4
 
 
+def test_resume_counts_iterations_of_a_checkpoint_newer_than_the_summary(tmp_path, monkeypatch):
+    """rsl-rl checkpoints the first iteration of a chunk; a run killed later in that chunk resumes from it, and the
+    summary counts that iteration's env steps too (every trained iteration exactly once)."""
+    import conquer_rl.train as train_mod
+
+    original = train_mod.ConquerRunner._log_iteration
+
+    def log_then_crash(self, *args, **kwargs):
+        if kwargs["it"] == 5:
+            raise RuntimeError("killed")
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(train_mod.ConquerRunner, "_log_iteration", log_then_crash)
+    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=4, iterations=8, eval_every=4, eval_episodes=0,
+                      mappo=MappoConfig(num_steps_per_env=4, save_interval=2))
+    out = tmp_path / "killed"
+    with pytest.raises(RuntimeError, match="killed"):
+        train(cfg, out)
+    assert json.loads((out / "summary.json").read_text())["iterations"] == 4 and (out / "model_4.pt").is_file()
+    monkeypatch.undo()
+    lines = []
+    s = train(cfg, out, resume=True, log=lines.append)
+    assert "(iteration 5)" in lines[0], lines
+    assert s["iterations"] == 8 and s["env_steps"] == 8 * 4 * 4
+
+
 def test_evaluation_in_a_reused_env_equals_one_in_a_fresh_env(small_run):
     """`EvalEnvs` (a stream's evaluations) reuses one env per task: after another policy's episodes, the same
     evaluation gives exactly what a fresh env gives, facts included."""
