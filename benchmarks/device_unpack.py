@@ -2,9 +2,9 @@
 
 `benchmarks/device_parts.sh` cuts the packed blobs (the installed site directory, an earlier machine's kernel cache
 when there is one, Warp's CPU JIT, the offline MiniLM embedder), laid end to end, into equal parts small enough for
-one device call each (the working tree plus what a call carries must stay under 64 MiB). Each call copies its part to /tmp/gw and runs this script, which
-installs every blob whose bytes are now all present and not installed yet, so the site directory is usable from
-the call that completes it on (later calls add the JIT and the embedder).
+one device call each (the working tree plus what a call carries must stay under 64 MiB). Each call copies its part
+to /tmp/gw and runs this script, which installs every blob whose bytes are now all present and not installed yet,
+so the site directory is usable from the call that completes it on (later calls add the JIT and the embedder).
     python3 benchmarks/device_unpack.py MANIFEST.json
 """
 import json
