@@ -4,7 +4,7 @@ rollout of the real SAG/critic observation layout is filled once, then the updat
     python benchmarks/learner_throughput.py --device cuda --worlds 4096 --robots 1 3 --out benchmarks/results/learn.json
 
 For each robot count it times rsl-rl's `PPO.update` and `ConquerPPO.update`, each with the networks eager and
-through `torch.compile`, and counts the update's host syncs on CUDA (`torch.cuda.set_sync_debug_mode`). With the
+through `torch.compile`, and `ConquerPPO` with its minibatch step eager and replayed as a CUDA graph, and counts the update's host syncs on CUDA (`torch.cuda.set_sync_debug_mode`). With the
 defaults (4096 worlds x 48 steps x n robots, 4 epochs x 4 minibatches) one update is one training iteration's
 learning phase, so `samples_per_s` compares directly with env-steps/s.
 """
@@ -106,6 +106,8 @@ def main():
     p.add_argument("--updates", type=int, default=5)
     p.add_argument("--algos", nargs="+", default=["rsl", "conquer"])
     p.add_argument("--compile", choices=["on", "off", "both"], default="both")
+    p.add_argument("--graph", choices=["on", "off", "both"], default="both",
+                   help="ConquerPPO's CUDA-graphed minibatch step (CUDA only; rsl-rl's PPO has none)")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     card = torch.cuda.get_device_name() if a.device.startswith("cuda") else "cpu"
@@ -113,11 +115,14 @@ def main():
     results = []
     for n in a.robots:
         for algo in a.algos:
-            for compiled in {"on": [True], "off": [False], "both": [False, True]}[a.compile]:
+            modes = {"on": [True], "off": [False], "both": [False, True]}
+            graphs = modes[a.graph] if algo == "conquer" and a.device.startswith("cuda") else [False]
+            for compiled, graph in [(c, g) for c in modes[a.compile] for g in graphs]:
                 env = RolloutOnlyEnv(n, a.worlds, a.device)
-                cfg = train_cfg("go2", env.layout, "base", MappoConfig(), logger="tensorboard")
+                cfg = train_cfg("go2", env.layout, "base", MappoConfig(cuda_graph=graph), logger="tensorboard")
                 if algo == "rsl":
                     cfg["algorithm"]["class_name"] = "PPO"
+                    del cfg["algorithm"]["cuda_graph"]
                 torch.manual_seed(0)
                 runner = ConquerRunner(env, cfg, log_dir=None, device=a.device)
                 if compiled:
@@ -126,8 +131,10 @@ def main():
                 runner.alg.train_mode()
                 fill_rollout(runner)
                 samples = samples_per_update(runner)
-                rep = {"algo": algo, "compiled": compiled, "num_robots": n, "worlds": a.worlds,
-                       "samples_per_update": samples, "card": card, **time_updates(runner, a.device, a.updates)}
+                timing = time_updates(runner, a.device, a.updates)
+                rep = {"algo": algo, "compiled": compiled, "graphed": bool(getattr(runner.alg, "cuda_graph", False)),
+                       "num_robots": n, "worlds": a.worlds,
+                       "samples_per_update": samples, "card": card, **timing}
                 rep["world_steps_per_s"] = round(samples / n / rep["update_s_median"], 1)
                 print("RESULT", json.dumps(rep), flush=True)
                 results.append(rep)

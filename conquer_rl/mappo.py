@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from dataclasses import dataclass
 
 import torch
 from rsl_rl.algorithms import PPO
 from rsl_rl.runners import OnPolicyRunner
+from rsl_rl.storage import RolloutStorage
+from tensordict import TensorDict
 
 from .modules.critic import TeamCritic
 from .modules.sag import LORA_TARGETS, TRAIN_MODES, SAGActor
@@ -46,6 +49,8 @@ class MappoConfig:
     """Initial action std (Isaac Lab Go2 default); a fresh adapter copies the backbone's std instead."""
     save_interval: int = 50
     """Iterations between rsl-rl checkpoints."""
+    cuda_graph: bool = True
+    """Replay each PPO minibatch step as a CUDA graph (CUDA with one GPU only; see `GraphedMinibatchStep`)."""
 
     def replace(self, **kw) -> "MappoConfig":
         return dataclasses.replace(self, **kw)
@@ -69,69 +74,105 @@ def train_cfg(embodiment: str, layout: dict, mode: str, cfg: MappoConfig = Mappo
                       "num_mini_batches": cfg.num_mini_batches, "clip_param": cfg.clip_param, "gamma": cfg.gamma,
                       "lam": cfg.lam, "value_loss_coef": cfg.value_loss_coef, "entropy_coef": cfg.entropy_coef,
                       "learning_rate": cfg.learning_rate, "max_grad_norm": cfg.max_grad_norm,
-                      "schedule": cfg.schedule, "desired_kl": cfg.desired_kl},
+                      "schedule": cfg.schedule, "desired_kl": cfg.desired_kl, "cuda_graph": cfg.cuda_graph},
     }
 
 
 class ConquerPPO(PPO):
     """rsl-rl's PPO update with one host read per update instead of four per minibatch (CUDA's sync debugger counts
-    39 synchronisations per update against rsl-rl's 119 on an H100, the rest from storage indexing and normalisers).
+    39 synchronisations per update against rsl-rl's 119 on an H100, the rest from storage indexing and normalisers),
+    and on CUDA each minibatch step (forward, loss, backward, clipping, Adam) replayed as one CUDA graph.
 
     rsl-rl reads each minibatch's KL on the host to adapt the learning rate (`kl_mean > ...`) and each loss with
     `.item()`; on a GPU every such read drains the launch queue. Here the learning rate is a device tensor shared
     by a fused Adam (one kernel per step instead of a foreach chain), the adaptive rule is evaluated with
     `torch.where`, and the losses are summed on the device and read once. The math is rsl-rl's (same loss, clipping,
     KL rule and bounds; with several GPUs every rank applies the rule to the same all-reduced KL, so no broadcast is
-    needed). RND, symmetry and recurrent models, which Conquer does not configure, run rsl-rl's own update."""
+    needed). RND, symmetry and recurrent models, which Conquer does not configure, run rsl-rl's own update.
 
-    def __init__(self, *args, **kwargs):
+    `cuda_graph` (algorithm config key; on CUDA with one GPU): a minibatch step of the SAG actor and team critic is
+    ~600 small operations, launch-bound at training batch sizes (on 2 CPU cores the same update with 4 worlds, where
+    compute is nil, takes 68 ms: 4 ms of dispatch per step). See `GraphedMinibatchStep`."""
+
+    def __init__(self, *args, cuda_graph: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
         params = [p for group in self.optimizer.param_groups for p in group["params"]]
         self._lr = torch.tensor(float(self.learning_rate), device=self.device)
-        self.optimizer = torch.optim.Adam(params, lr=self._lr, fused=True)
+        self.cuda_graph = bool(cuda_graph) and torch.device(self.device).type == "cuda" and not self.is_multi_gpu
+        self.optimizer = torch.optim.Adam(params, lr=self._lr, fused=True, capturable=self.cuda_graph)
+        self._graphed: GraphedMinibatchStep | None = None
 
     def update(self) -> dict[str, float]:
         if self.rnd or self.symmetry or self.actor.is_recurrent or self.critic.is_recurrent:
             return super().update()
         sums = torch.zeros(3, device=self.device)  # value loss, surrogate loss, entropy
-        for batch in self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs):
-            if self.normalize_advantage_per_mini_batch:
-                with torch.no_grad():
-                    batch.advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
-            with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision,
-                                    dtype=torch.bfloat16):
-                self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
-                           stochastic_output=True)
-                log_prob = self.actor.get_output_log_prob(batch.actions)
-                values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
-                entropy = self.actor.output_entropy
-                if self.desired_kl is not None and self.schedule == "adaptive":
-                    self._adapt_learning_rate(batch.old_distribution_params, self.actor.output_distribution_params)
-                advantages = torch.squeeze(batch.advantages)
-                ratio = torch.exp(log_prob - torch.squeeze(batch.old_actions_log_prob))
-                surrogate_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(
-                    ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)).mean()
-                if self.use_clipped_value_loss:
-                    clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
-                    value_loss = torch.max((values - batch.returns).pow(2), (clipped - batch.returns).pow(2)).mean()
-                else:
-                    value_loss = (batch.returns - values).pow(2).mean()
-                loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy.mean()
-            self.optimizer.zero_grad()
-            loss.backward()
-            if self.is_multi_gpu:
-                self.reduce_parameters()
-            torch.nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
-            torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
-            self.optimizer.step()
-            sums += torch.stack([value_loss, surrogate_loss, entropy.mean()]).detach()
+        if self.cuda_graph:
+            self._graphed_update(sums)
+        else:
+            for batch in self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs):
+                self.optimizer.zero_grad()
+                self._minibatch_step(batch, sums)
         obs = self.storage.observations.flatten(0, 1)
         self.actor.update_normalization(obs)
         self.critic.update_normalization(obs)
+        if self._graphed is not None:
+            self._graphed.pins.restore()  # normalisers reassign their std buffer; the graph reads the old one
         updates = self.num_learning_epochs * self.num_mini_batches
         *means, self.learning_rate = torch.cat([sums / updates, self._lr.reshape(1)]).tolist()  # the one sync
         self.storage.clear()
         return dict(zip(("value", "surrogate", "entropy"), means))
+
+    def _minibatch_step(self, batch, sums: torch.Tensor) -> None:
+        """PPO loss on one minibatch, backward, gradient clipping and the Adam step; adds the minibatch's value loss,
+        surrogate loss and mean entropy to `sums`. Gradients must be zeroed (or None) before."""
+        advantages = torch.squeeze(batch.advantages)
+        if self.normalize_advantage_per_mini_batch:  # a new tensor: a graph's static input must not be rebound
+            with torch.no_grad():
+                advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision,
+                                dtype=torch.bfloat16, cache_enabled=not self.cuda_graph):
+            self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
+                       stochastic_output=True)
+            log_prob = self.actor.get_output_log_prob(batch.actions)
+            values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+            entropy = self.actor.output_entropy
+            if self.desired_kl is not None and self.schedule == "adaptive":
+                self._adapt_learning_rate(batch.old_distribution_params, self.actor.output_distribution_params)
+            ratio = torch.exp(log_prob - torch.squeeze(batch.old_actions_log_prob))
+            surrogate_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(
+                ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)).mean()
+            if self.use_clipped_value_loss:
+                clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
+                value_loss = torch.max((values - batch.returns).pow(2), (clipped - batch.returns).pow(2)).mean()
+            else:
+                value_loss = (batch.returns - values).pow(2).mean()
+            loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy.mean()
+        loss.backward()
+        if self.is_multi_gpu:
+            self.reduce_parameters()
+        torch.nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
+        self.optimizer.step()
+        sums += torch.stack([value_loss, surrogate_loss, entropy.mean()]).detach()
+
+    def _graphed_update(self, sums: torch.Tensor) -> None:
+        """rsl-rl's minibatch order (one permutation shared by all epochs), each minibatch gathered into the graph's
+        static inputs and its step replayed. The graph is (re)captured when it does not exist yet, when the
+        trainable set or a train/eval flag changed, or after a checkpoint load (new optimizer state)."""
+        st = self.storage
+        signature = (tuple(p.requires_grad for p in self.optimizer.param_groups[0]["params"]),
+                     tuple(m.training for m in self.actor.modules()), tuple(m.training for m in self.critic.modules()))
+        if self._graphed is None or self._graphed.signature != signature:
+            self._graphed = GraphedMinibatchStep(self, st.num_envs * st.num_transitions_per_env // self.num_mini_batches,
+                                                 signature)
+        graphed, mb, flat = self._graphed, self._graphed.rows, _FlatRollout(st)
+        indices = torch.randperm(self.num_mini_batches * mb, device=self.device)
+        graphed.sums.zero_()
+        for _ in range(self.num_learning_epochs):
+            for i in range(self.num_mini_batches):
+                graphed.gather(flat, indices[i * mb:(i + 1) * mb])
+                graphed.step()
+        sums += graphed.sums
 
     @torch.no_grad()
     def _adapt_learning_rate(self, old_params, new_params) -> None:
@@ -150,14 +191,116 @@ class ConquerPPO(PPO):
         """rsl-rl's load, then the loaded optimizer groups are pointed back at the device learning rate and the
         fused kernel (a checkpoint stores a float lr and, from rsl-rl's own PPO, non-fused Adam settings)."""
         loaded = super().load(loaded_dict, load_cfg, strict)
+        self._graphed = None  # the loaded optimizer state lives in new tensors: capture again
         self._lr.fill_(float(self.optimizer.param_groups[0]["lr"]))
         for group in self.optimizer.param_groups:
-            group.update(lr=self._lr, fused=True, foreach=None, capturable=False)
+            group.update(lr=self._lr, fused=True, foreach=None, capturable=self.cuda_graph)
         for state in self.optimizer.state.values():
             if "step" in state:
                 state["step"] = state["step"].to(self._lr.device, torch.float32)
         self.learning_rate = float(self._lr)
         return loaded
+
+
+class _FlatRollout:
+    """The rollout storage's tensors with (steps, envs) flattened to rows, the layout rsl-rl's minibatches index."""
+
+    def __init__(self, st: RolloutStorage):
+        self.observations = st.observations.flatten(0, 1)
+        self.actions, self.values = st.actions.flatten(0, 1), st.values.flatten(0, 1)
+        self.advantages, self.returns = st.advantages.flatten(0, 1), st.returns.flatten(0, 1)
+        self.old_actions_log_prob = st.actions_log_prob.flatten(0, 1)
+        self.old_distribution_params = tuple(q.flatten(0, 1) for q in st.distribution_params)
+
+
+class BufferPins:
+    """Keeps every buffer of `modules` at the address it has now. rsl-rl's `EmpiricalNormalization.update`
+    reassigns its `_std` buffer (`self._std = torch.sqrt(self._var)`); a CUDA graph captured before would go on
+    reading the old tensor. `restore()` copies a reassigned buffer's value into the pinned tensor and puts that back."""
+
+    def __init__(self, modules):
+        self.pinned = [(m, name, t) for module in modules for m in module.modules()
+                       for name, t in m._buffers.items() if t is not None]
+
+    def restore(self) -> None:
+        for m, name, t in self.pinned:
+            now = m._buffers[name]
+            if now is not t:
+                t.copy_(now)
+                m._buffers[name] = t
+
+
+class GraphedMinibatchStep:
+    """One minibatch step of a `ConquerPPO` (`_minibatch_step`: loss, backward, clipping, Adam on the device
+    learning rate, loss sums) captured as a CUDA graph over static input buffers of `rows` samples.
+
+    The first `WARMUP` steps run eagerly on a side stream (real steps: they create Adam's state and settle cuBLAS
+    workspaces and compiled kernels), the next is captured and then replayed, as is every later one, so each call is
+    one real optimizer step with the eager step's math. Gradients live in the graph's memory pool and are overwritten
+    by each replay. If capture fails (an operation that syncs with the host, a compiler that cannot be captured) the
+    algorithm warns once and stays eager."""
+
+    WARMUP = 3
+
+    def __init__(self, alg: "ConquerPPO", rows: int, signature):
+        st, self.alg, self.rows, self.signature = alg.storage, alg, rows, signature
+
+        def buf(t: torch.Tensor) -> torch.Tensor:
+            return torch.zeros((rows, *t.shape[2:]), dtype=t.dtype, device=t.device)
+
+        obs = TensorDict({k: buf(v) for k, v in st.observations.items()}, batch_size=[rows], device=alg.device)
+        self.batch = RolloutStorage.Batch(
+            observations=obs, actions=buf(st.actions), values=buf(st.values), advantages=buf(st.advantages),
+            returns=buf(st.returns), old_actions_log_prob=buf(st.actions_log_prob),
+            old_distribution_params=tuple(buf(q) for q in st.distribution_params))
+        self.sums = torch.zeros(3, device=alg.device)
+        self.pins = BufferPins([alg.actor, alg.critic])
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self.calls, self.failed = 0, False
+        self._side = torch.cuda.Stream(device=alg.device)
+
+    def gather(self, flat: _FlatRollout, idx: torch.Tensor) -> None:
+        """Copy the rollout rows `idx` into the static inputs (one index_select per tensor)."""
+        b = self.batch
+        for k, dst in b.observations.items():
+            torch.index_select(flat.observations[k], 0, idx, out=dst)
+        for name in ("actions", "values", "advantages", "returns", "old_actions_log_prob"):
+            torch.index_select(getattr(flat, name), 0, idx, out=getattr(b, name))
+        for src, dst in zip(flat.old_distribution_params, b.old_distribution_params):
+            torch.index_select(src, 0, idx, out=dst)
+
+    def step(self) -> None:
+        alg = self.alg
+        if self.graph is not None:
+            self.graph.replay()
+            return
+        self.calls += 1
+        if self.failed:
+            alg.optimizer.zero_grad()
+            alg._minibatch_step(self.batch, self.sums)
+            return
+        if self.calls <= self.WARMUP:
+            self._side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(self._side):
+                alg.optimizer.zero_grad(set_to_none=True)
+                alg._minibatch_step(self.batch, self.sums)
+            torch.cuda.current_stream().wait_stream(self._side)
+            return
+        alg.optimizer.zero_grad(set_to_none=True)  # backward then allocates the gradients in the graph's pool
+        graph = torch.cuda.CUDAGraph()
+        try:
+            with torch.cuda.graph(graph):
+                alg._minibatch_step(self.batch, self.sums)
+        except Exception as err:  # noqa: BLE001 - capture refuses host syncs and some compiled kernels
+            torch.cuda.synchronize()
+            warnings.warn(f"CUDA graph capture of the PPO minibatch step failed ({type(err).__name__}: "
+                          f"{str(err)[:200]}); updating eagerly")
+            self.failed, alg.cuda_graph = True, False  # this update ends eagerly, later ones take the eager loop
+            alg.optimizer.zero_grad(set_to_none=True)
+            alg._minibatch_step(self.batch, self.sums)
+            return
+        self.graph = graph
+        graph.replay()  # capture records without running: this replay is the step
 
 
 class ConquerRunner(OnPolicyRunner):

@@ -296,6 +296,7 @@ def test_sync_free_ppo_update_matches_rsl_rl(tmp_path):
         cfg = train_cfg("go2", SyntheticVecEnv(2).layout, "base", MappoConfig(num_steps_per_env=8, save_interval=1))
         if name == "rsl":
             cfg["algorithm"]["class_name"] = "PPO"
+            del cfg["algorithm"]["cuda_graph"]
         torch.manual_seed(0)
         runners[name] = ConquerRunner(SyntheticVecEnv(2), cfg, str(tmp_path / name), "cpu")
     ref, ours = runners["rsl"].alg, runners["conquer"].alg
@@ -333,6 +334,74 @@ def test_sync_free_ppo_update_matches_rsl_rl(tmp_path):
     before = {k: v.clone() for k, v in ours.actor.state_dict().items()}
     runners["conquer"].learn(1)
     assert any(not torch.equal(before[k], v) for k, v in ours.actor.state_dict().items())
+
+
+def test_buffer_pins_keep_a_rebound_normaliser_buffer_at_its_address():
+    """rsl-rl's normaliser rebinds `_std` on update; a captured CUDA graph reads the old tensor unless pinned."""
+    from rsl_rl.modules import EmpiricalNormalization
+
+    from conquer_rl.mappo import BufferPins
+
+    norm = EmpiricalNormalization(3).train()
+    std_before = norm._std
+    pins = BufferPins([norm])
+    norm.update(torch.randn(64, 3) * 5.0)
+    assert norm._std is not std_before  # rsl-rl rebinds (why the pins exist)
+    rebound = norm._std.clone()
+    pins.restore()
+    assert norm._std is std_before and torch.equal(norm._std, rebound)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
+def test_cuda_graph_update_takes_the_eager_update_steps(tmp_path):
+    """ConquerPPO with its minibatch step captured as a CUDA graph (warm-up, capture, replays) takes the eager
+    loop's steps on the same rollouts, over two updates (the second reads normaliser statistics rebound after the
+    capture, through the pins)."""
+    import copy
+
+    from test_policy import SyntheticVecEnv  # noqa: E402
+
+    from conquer_rl.mappo import ConquerRunner, train_cfg
+
+    class CudaEnv(SyntheticVecEnv):
+        def __init__(self, n):
+            super().__init__(n)
+            self.device = "cuda"
+            self.episode_length_buf = self.episode_length_buf.cuda()
+
+        def get_observations(self):
+            return self._obs.to("cuda")
+
+        def step(self, actions):
+            self.episode_length_buf = self.episode_length_buf.cpu()
+            obs, rew, done, extras = super().step(actions.cpu())
+            self.episode_length_buf = self.episode_length_buf.cuda()
+            return obs.to("cuda"), rew.cuda(), done.cuda(), {"time_outs": extras["time_outs"].cuda()}
+
+    runners = {}
+    for graph in (False, True):
+        cfg = train_cfg("go2", CudaEnv(2).layout, "base", MappoConfig(num_steps_per_env=8, cuda_graph=graph))
+        torch.manual_seed(0)
+        runners[graph] = ConquerRunner(CudaEnv(2), cfg, str(tmp_path / str(graph)), "cuda")
+    eager, graphed = runners[False].alg, runners[True].alg
+    assert graphed.cuda_graph and not eager.cuda_graph
+    for update in range(2):
+        torch.manual_seed(10 + update)
+        _rollout(runners[False])
+        graphed.storage = copy.deepcopy(eager.storage)
+        losses = {}
+        for name, alg in (("eager", eager), ("graphed", graphed)):
+            torch.manual_seed(2)  # same minibatch permutation
+            losses[name] = alg.update()
+        assert graphed._graphed is not None and graphed._graphed.graph is not None, "the step was not captured"
+        for k in ("value", "surrogate", "entropy"):
+            assert losses["graphed"][k] == pytest.approx(losses["eager"][k], rel=1e-4, abs=1e-6), (update, k)
+        assert graphed.learning_rate == pytest.approx(eager.learning_rate, rel=1e-6)
+        for net in ("actor", "critic"):
+            a, b = getattr(eager, net).state_dict(), getattr(graphed, net).state_dict()
+            bad = {k: float((a[k] - b[k]).abs().max()) for k in a
+                   if k != "mlp.backbone.attn_k.base.bias" and not torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-5)}
+            assert not bad, (update, net, bad)
 
 
 def test_summary_names_every_card_a_resumed_run_used():
