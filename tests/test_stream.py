@@ -133,6 +133,25 @@ def test_changed_config_refuses_to_resume(uninterrupted):
         Stream(config(budget=3), uninterrupted)
 
 
+def test_a_run_begun_before_a_speed_only_setting_existed_resumes(uninterrupted, tmp_path):
+    """A state.json written before `MappoConfig.cuda_graph` existed (the committed GPU stream's) resumes, and
+    switching the graphed update off is no config change; a PPO setting that changes results still refuses."""
+    import shutil
+
+    run = tmp_path / "old"
+    shutil.copytree(uninterrupted, run)
+    state = json.loads((run / "state.json").read_text())
+    del state["config"]["mappo"]["cuda_graph"]
+    (run / "state.json").write_text(json.dumps(state))
+    cfg = Stream.open(run).cfg
+    assert cfg.mappo.cuda_graph  # the default
+    cfg.mappo = cfg.mappo.replace(cuda_graph=False)
+    Stream(cfg, run)
+    cfg.mappo = cfg.mappo.replace(clip_param=0.3)
+    with pytest.raises(ValueError, match="another config"):
+        Stream(cfg, run)
+
+
 def test_finetune_is_measured(tmp_path):
     s = Stream(config("finetune"), tmp_path / "ft").run()
     R = np.array(s["R"])

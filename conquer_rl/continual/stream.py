@@ -111,6 +111,15 @@ class StreamConfig:
         return d
 
 
+def _comparable(config: dict) -> dict:
+    """A stream config as a resume compares it: without the settings that change speed, not results (the device,
+    the CUDA-graphed PPO step), and with PPO settings added after the run began read as their defaults."""
+    c = {k: v for k, v in config.items() if k != "device"}
+    c["mappo"] = {**dataclasses.asdict(MappoConfig()), **(c.get("mappo") or {})}
+    c["mappo"].pop("cuda_graph")
+    return c
+
+
 def _content_digest(path, fmt: str) -> str:
     """16 hex of the content hash of an artifact's tensors (checked against them on reading). Not of the file's
     bytes: safetensors writes its metadata in a random order, so a skill file rewritten from the library (a routing
@@ -169,8 +178,8 @@ class Stream:
         cfg_json = self.cfg.to_json()
         if self.state_path.is_file():
             state = json.loads(self.state_path.read_text())
-            changed = {k: (state["config"].get(k), v) for k, v in cfg_json.items()
-                       if state["config"].get(k) != v and k != "device"}
+            stored, now = _comparable(state["config"]), _comparable(cfg_json)
+            changed = {k: (stored.get(k), v) for k, v in now.items() if stored.get(k) != v}
             old_it, new_it = changed.pop("base_iterations", (None, None))
             if new_it is not None and (changed or "base" in state["done"] or new_it < old_it):
                 changed["base_iterations"] = (old_it, new_it)
