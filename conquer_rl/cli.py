@@ -67,7 +67,7 @@ def _cmd_train(args) -> int:
         print("conquer train: --task is required unless --mode base (which defaults to the mix "
               f"{', '.join(BASE_MIX)})", file=sys.stderr)
         return 2
-    mappo = MappoConfig(save_interval=args.save_interval)
+    mappo = MappoConfig(save_interval=args.save_interval, cuda_graph=args.cuda_graph)
     if args.rollout:
         mappo = mappo.replace(num_steps_per_env=args.rollout)
     if args.lr:
@@ -125,6 +125,7 @@ def _cmd_stream(args) -> int:
         mappo = mappo.replace(num_steps_per_env=args.rollout)
     if args.save_interval:
         mappo = mappo.replace(save_interval=args.save_interval)
+    mappo = mappo.replace(cuda_graph=args.cuda_graph)
     # point-mini streams start from the shipped point backbone (conquer_rl/pretrained/), so the demo's minutes go to
     # the stream itself; --base-init none trains theta from scratch
     base_init = None if args.base_init == "none" else args.base_init or (str(POINT_MINI_BACKBONE) if point else None)
@@ -192,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--save-interval", type=int, default=50, help="iterations between checkpoints")
     tr.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                     help="torch.compile the networks (default: on CUDA only)")
+    tr.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=True,
+                    help="replay each PPO minibatch step as a CUDA graph (CUDA with one GPU; same math, fewer launches)")
     tr.set_defaults(func=_cmd_train)
 
     e = sub.add_parser("eval", help="success rate of a skill on a task, with a 95%% confidence interval")
@@ -230,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--rollout", type=int, help="steps per env per iteration")
     st.add_argument("--save-interval", type=int, help="iterations between checkpoints (default 50); a GPU stage "
                                                       "killed mid-way resumes from its last one")
+    st.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=True,
+                    help="replay each PPO minibatch step as a CUDA graph (CUDA with one GPU; same math, fewer launches)")
     st.add_argument("--seed", type=int, default=0)
     st.add_argument("--device", help="'cpu' or 'cuda' (default: cuda when available)")
     st.add_argument("--out", help="output directory (default runs/stream-<stream>-<method>-s<seed>); re-running "
