@@ -56,6 +56,19 @@ class MappoConfig:
         return dataclasses.replace(self, **kw)
 
 
+SPEED_ONLY = ("cuda_graph",)
+"""`MappoConfig` fields that change speed, not results: a resumed run may change them."""
+
+
+def comparable_mappo(stored: dict | None) -> dict:
+    """A stored `MappoConfig` dict as a resume compares it: fields added after it was written read as their
+    defaults, `SPEED_ONLY` fields are left out."""
+    c = {**dataclasses.asdict(MappoConfig()), **(stored or {})}
+    for k in SPEED_ONLY:
+        c.pop(k)
+    return c
+
+
 def train_cfg(embodiment: str, layout: dict, mode: str, cfg: MappoConfig = MappoConfig(),
               lora_targets=LORA_TARGETS, logger: str = "tensorboard") -> dict:
     """The rsl-rl `train_cfg` dict for an `OnPolicyRunner`."""

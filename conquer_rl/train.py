@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from .mappo import ConquerRunner, MappoConfig, train_cfg
+from .mappo import ConquerRunner, MappoConfig, comparable_mappo, train_cfg
 from .modules.sag import TRAIN_MODES, SAGActor
 from .skills import backbone_hash, load_backbone, load_skill, read_artifact, save_backbone, save_skill, SKILL_FORMAT
 
@@ -215,7 +215,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         summary["learn_s"] += timing["learn_s"]
         summary.setdefault("chunks", []).append({
             "iterations": [start_it, start_it + n], "card": card, "env_steps_per_s": n * cfg.mappo.num_steps_per_env
-            * worlds / dt, "collect_s": timing["collect_s"], "learn_s": timing["learn_s"]})
+            * worlds / dt, "collect_s": timing["collect_s"], "learn_s": timing["learn_s"],
+            "cuda_graph": runner.alg.cuda_graph})
         timing.update(collect_s=0.0, learn_s=0.0)
         if rank == 0:
             if cfg.eval_episodes > 0 and stopped is None:
@@ -243,7 +244,9 @@ def _prepare_out(out: Path, cfg_json: dict, resume: bool) -> None:
         if not cfg_path.is_file():
             raise FileNotFoundError(f"--resume: {out} has no config.json (nothing to resume)")
         old = json.loads(cfg_path.read_text())
-        changed = {k: (old.get(k), v) for k, v in cfg_json.items() if old.get(k) != v and k != "iterations"}
+        old["mappo"] = comparable_mappo(old.get("mappo"))
+        now = {**cfg_json, "mappo": comparable_mappo(cfg_json["mappo"])}
+        changed = {k: (old.get(k), v) for k, v in now.items() if old.get(k) != v and k != "iterations"}
         if changed:
             raise ValueError(f"--resume: the config differs from the run in {out}: "
                              + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in changed.items()))

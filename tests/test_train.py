@@ -404,6 +404,23 @@ def test_cuda_graph_update_takes_the_eager_update_steps(tmp_path):
             assert not bad, (update, net, bad)
 
 
+def test_resume_accepts_a_config_written_before_a_speed_only_setting(tmp_path):
+    """A run's config.json from before `MappoConfig.cuda_graph` existed (the committed GPU runs') resumes, also
+    with the graphed step switched off; a PPO setting that changes results is still refused."""
+    from conquer_rl.train import TrainConfig, _prepare_out
+
+    cfg = TrainConfig(tasks=("1d-cube-flat",), mode="base", num_envs=8, iterations=4)
+    old = cfg.to_json()
+    del old["mappo"]["cuda_graph"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    _prepare_out(tmp_path, cfg.to_json(), resume=True)
+    cfg.mappo = cfg.mappo.replace(cuda_graph=False)
+    _prepare_out(tmp_path, cfg.to_json(), resume=True)
+    cfg.mappo = cfg.mappo.replace(clip_param=0.3)
+    with pytest.raises(ValueError, match="config differs"):
+        _prepare_out(tmp_path, cfg.to_json(), resume=True)
+
+
 def test_summary_names_every_card_a_resumed_run_used():
     from conquer_rl.train import _finish_summary
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mappo import MappoConfig
+from ..mappo import MappoConfig, comparable_mappo
 from ..skills import BACKBONE_FORMAT, SKILL_FORMAT, read_artifact, write_skill_file
 from ..train import BASE_MIX, EvalEnvs, TrainConfig, card_name, load_policy, run_episodes, train, write_json
 from . import metrics
@@ -112,11 +112,10 @@ class StreamConfig:
 
 
 def _comparable(config: dict) -> dict:
-    """A stream config as a resume compares it: without the settings that change speed, not results (the device,
-    the CUDA-graphed PPO step), and with PPO settings added after the run began read as their defaults."""
+    """A stream config as a resume compares it: without the device and the PPO settings that change speed, not
+    results, and with PPO settings added after the run began read as their defaults (`comparable_mappo`)."""
     c = {k: v for k, v in config.items() if k != "device"}
-    c["mappo"] = {**dataclasses.asdict(MappoConfig()), **(c.get("mappo") or {})}
-    c["mappo"].pop("cuda_graph")
+    c["mappo"] = comparable_mappo(c.get("mappo"))
     return c
 
 
