@@ -5,10 +5,13 @@
 # them with a CPU kernel, "'NoneType' object has no attribute 'wp_compile_cpp'" without it, seen on an H100) and the
 # offline MiniLM embedder (streams need it); then benchmarks/device_parts.sh cuts them into equal call-sized parts.
 # Fewer, fuller staging calls mean fewer starts lost when the device tool takes a machine back mid-staging.
-#   bash ../shared/device/stage.sh && bash benchmarks/device_stage.sh
+#   EXTRA_WHEELS=newton-usd-schemas bash ../shared/device/stage.sh && bash benchmarks/device_stage.sh
+# (the GPU image lacks newton-usd-schemas, which Newton's USD importer needs: without it every scene fails to load)
 set -euo pipefail
 ROOT=$(pwd); DW="$ROOT/.device-wheels"; WORK=$(mktemp -d); BLOBS="$DW/blobs"
 mkdir -p "$WORK/wheels" && cat "$DW"/p*/chunk.* | tar xf - -C "$WORK/wheels"
+ls "$WORK"/wheels/newton_usd_schemas-*.whl >/dev/null 2>&1 || {
+  echo "newton-usd-schemas is missing: EXTRA_WHEELS=newton-usd-schemas bash ../shared/device/stage.sh first" >&2; exit 1; }
 python3 -m pip install -q --no-deps --no-index --no-compile --only-binary=:all: --python-version 3.12 \
   --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
   --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --target "$WORK/site" "$WORK"/wheels/*.whl
