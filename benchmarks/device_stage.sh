@@ -26,4 +26,7 @@ python3 -m pip install -q --no-deps --no-index --no-compile --target "$WORK/mini
 rm -rf "$WORK/minilm/bin"
 tar cf - -C "$WORK/minilm" . | xz -T2 -9 > "$BLOBS/minilm.tar.xz"
 rm -rf "$WORK"
+# the CUDA binaries of the scenes' Warp modules, compiled here (benchmarks/warp_aot_cache.py), unless an earlier
+# machine's cache (device_cache.sh save) is already in .device-wheels/kc
+ls "$DW"/kc/kcache.* >/dev/null 2>&1 || python3 "$ROOT/benchmarks/warp_aot_cache.py" --out "$DW/kc"
 bash "$ROOT/benchmarks/device_parts.sh" "$BLOBS"
