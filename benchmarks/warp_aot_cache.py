@@ -37,14 +37,16 @@ def load_scene_modules(task_id: str) -> None:
         env.step(torch.zeros(env.num_envs, env.num_robots, env.action_dim))
 
 
-def compile_loaded_modules() -> list[pathlib.Path]:
+def loaded_modules() -> list:
+    """The Warp modules loaded so far (on the CPU, by the scenes)."""
     from warp._src.context import user_modules
 
-    out = []
-    for module in list(user_modules.values()):
-        if module.execs:  # loaded on the CPU by a scene
-            out += wp.compile_aot_module(module, arch=ARCH)
-    return out
+    return [m for m in list(user_modules.values()) if m.execs]
+
+
+def compile_for_device(modules) -> list[pathlib.Path]:
+    """sm_90 binaries of `modules` in Warp's kernel cache, at each module's CUDA block size."""
+    return [p for m in modules for p in wp.compile_aot_module(m, arch=ARCH)]
 
 
 def pack(binaries: list[pathlib.Path], out_dir: pathlib.Path) -> list[pathlib.Path]:
@@ -78,7 +80,7 @@ def main():
     for t in a.tasks:
         load_scene_modules(t)
         print(f"{t}: scene modules loaded ({time.perf_counter() - t0:.0f} s)", flush=True)
-    binaries = sorted(set(compile_loaded_modules()))
+    binaries = sorted(set(compile_for_device(loaded_modules())))
     parts = pack(binaries, pathlib.Path(a.out))
     print(f"{len(binaries)} sm_{ARCH} modules in {time.perf_counter() - t0:.0f} s -> "
           + ", ".join(f"{p} ({p.stat().st_size} bytes)" for p in parts))
