@@ -144,11 +144,14 @@ class ConquerPPO(PPO):
                 advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
         with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision,
                                 dtype=torch.bfloat16, cache_enabled=not self.cuda_graph):
-            # rsl-rl runs the actor with stochastic_output=True and discards the sample: the distribution alone is
-            # the same math without the draw (torch.normal checks a tensor std on the host: not capturable)
             actor = self.actor
-            actor.distribution.update(actor.mlp(actor.get_latent(batch.observations, batch.masks,
-                                                                 batch.hidden_states[0])))
+            if self.cuda_graph:  # the distribution without rsl-rl's discarded draw: torch.normal checks a tensor
+                # std on the host (a sync, not capturable); same math, another random stream
+                actor.distribution.update(actor.mlp(actor.get_latent(batch.observations, batch.masks,
+                                                                     batch.hidden_states[0])))
+            else:  # rsl-rl's call, its discarded sample included, so eager runs keep rsl-rl's random stream
+                actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
+                      stochastic_output=True)
             log_prob = self.actor.get_output_log_prob(batch.actions)
             values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
             entropy = self.actor.output_entropy
