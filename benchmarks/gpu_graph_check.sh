@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One device call for the CUDA-graphed PPO step (issue 4): its CUDA tests, then 1d-cube-flat end to end (4096
 # worlds, base mode, 30 iterations in two 15-iteration chunks; the second chunk is the steady state) with the graphed
-# step and, as the baseline on the same machine, without it; then the update alone (learner_throughput.py). A fresh
+# step and, as the baseline on the same machine, without it; then the update alone (learner_throughput.py) and a
+# profile of the collection's rollout step (env_profile.py --policy: act, env step, storage, bookkeeping). A fresh
 # machine compiles Warp and Inductor kernels for the first run (~2-3 min; the second reuses them).
 #   bash benchmarks/gpu_graph_check.sh        (after staging: source /tmp/gw/env.sh first)
 set -uo pipefail
@@ -15,3 +16,5 @@ for G in cuda-graph no-cuda-graph; do
 done
 timeout "${LEARN_LIMIT:-120}" python3 benchmarks/learner_throughput.py --device cuda --worlds 4096 --robots 1 3 \
   --algos conquer --compile on --graph both --updates 5 --out "$OUT/learn_graph.json" 2>&1 | grep RESULT
+timeout "${PROFILE_LIMIT:-120}" python3 benchmarks/env_profile.py --device cuda --worlds 4096 --robots 1 --policy \
+  --out "$OUT/rollout_profile_r1.txt" 2>&1 | tail -5
