@@ -4,9 +4,10 @@ rollout of the real SAG/critic observation layout is filled once, then the updat
     python benchmarks/learner_throughput.py --device cuda --worlds 4096 --robots 1 3 --out benchmarks/results/learn.json
 
 For each robot count it times rsl-rl's `PPO.update` and `ConquerPPO.update`, each with the networks eager and
-through `torch.compile`, and `ConquerPPO` with its minibatch step eager and replayed as a CUDA graph, and counts the update's host syncs on CUDA (`torch.cuda.set_sync_debug_mode`). With the
-defaults (4096 worlds x 48 steps x n robots, 4 epochs x 4 minibatches) one update is one training iteration's
-learning phase, so `samples_per_s` compares directly with env-steps/s.
+through `torch.compile`, `ConquerPPO` also with its minibatch step eager and replayed as a CUDA graph, and counts
+the update's host syncs on CUDA (`torch.cuda.set_sync_debug_mode`). With the defaults (4096 worlds x 48 steps x n
+robots, 4 epochs x 4 minibatches) one update is one training iteration's learning phase, so `samples_per_s`
+compares directly with env-steps/s.
 """
 
 import argparse
@@ -113,9 +114,9 @@ def main():
     card = torch.cuda.get_device_name() if a.device.startswith("cuda") else "cpu"
     use_tf32(a.device)  # as `conquer train` does
     results = []
+    modes = {"on": [True], "off": [False], "both": [False, True]}
     for n in a.robots:
         for algo in a.algos:
-            modes = {"on": [True], "off": [False], "both": [False, True]}
             graphs = modes[a.graph] if algo == "conquer" and a.device.startswith("cuda") else [False]
             for compiled, graph in [(c, g) for c in modes[a.compile] for g in graphs]:
                 env = RolloutOnlyEnv(n, a.worlds, a.device)

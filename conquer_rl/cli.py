@@ -153,6 +153,12 @@ def _cmd_transfer(args) -> int:
     return 0
 
 
+def _add_cuda_graph_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=True,
+                        help="replay each PPO minibatch step as a CUDA graph (CUDA with one GPU; same math, fewer "
+                             "launches)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="conquer", description="Conquer on Newton: multi-Go2 push-to-goal skills.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -193,8 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--save-interval", type=int, default=50, help="iterations between checkpoints")
     tr.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                     help="torch.compile the networks (default: on CUDA only)")
-    tr.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=True,
-                    help="replay each PPO minibatch step as a CUDA graph (CUDA with one GPU; same math, fewer launches)")
+    _add_cuda_graph_flag(tr)
     tr.set_defaults(func=_cmd_train)
 
     e = sub.add_parser("eval", help="success rate of a skill on a task, with a 95%% confidence interval")
@@ -233,8 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--rollout", type=int, help="steps per env per iteration")
     st.add_argument("--save-interval", type=int, help="iterations between checkpoints (default 50); a GPU stage "
                                                       "killed mid-way resumes from its last one")
-    st.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=True,
-                    help="replay each PPO minibatch step as a CUDA graph (CUDA with one GPU; same math, fewer launches)")
+    _add_cuda_graph_flag(st)
     st.add_argument("--seed", type=int, default=0)
     st.add_argument("--device", help="'cpu' or 'cuda' (default: cuda when available)")
     st.add_argument("--out", help="output directory (default runs/stream-<stream>-<method>-s<seed>); re-running "

@@ -178,13 +178,13 @@ class ConquerPPO(PPO):
         """rsl-rl's minibatch order (one permutation shared by all epochs), each minibatch gathered into the graph's
         static inputs and its step replayed. The graph is (re)captured when it does not exist yet, when the
         trainable set or a train/eval flag changed, or after a checkpoint load (new optimizer state)."""
-        st = self.storage
+        st, flat = self.storage, _flat_batch(self.storage)
         signature = (tuple(p.requires_grad for p in self.optimizer.param_groups[0]["params"]),
                      tuple(m.training for m in self.actor.modules()), tuple(m.training for m in self.critic.modules()))
         if self._graphed is None or self._graphed.signature != signature:
-            self._graphed = GraphedMinibatchStep(self, st.num_envs * st.num_transitions_per_env // self.num_mini_batches,
-                                                 signature)
-        graphed, mb, flat = self._graphed, self._graphed.rows, _FlatRollout(st)
+            rows = st.num_envs * st.num_transitions_per_env // self.num_mini_batches
+            self._graphed = GraphedMinibatchStep(self, flat, rows, signature)
+        graphed, mb = self._graphed, self._graphed.rows
         indices = torch.randperm(self.num_mini_batches * mb, device=self.device)
         graphed.sums.zero_()
         for _ in range(self.num_learning_epochs):
@@ -221,15 +221,17 @@ class ConquerPPO(PPO):
         return loaded
 
 
-class _FlatRollout:
-    """The rollout storage's tensors with (steps, envs) flattened to rows, the layout rsl-rl's minibatches index."""
+_ROW_FIELDS = ("actions", "values", "advantages", "returns", "old_actions_log_prob")
+"""The single-tensor fields of a minibatch (besides observations and the old distribution parameters)."""
 
-    def __init__(self, st: RolloutStorage):
-        self.observations = st.observations.flatten(0, 1)
-        self.actions, self.values = st.actions.flatten(0, 1), st.values.flatten(0, 1)
-        self.advantages, self.returns = st.advantages.flatten(0, 1), st.returns.flatten(0, 1)
-        self.old_actions_log_prob = st.actions_log_prob.flatten(0, 1)
-        self.old_distribution_params = tuple(q.flatten(0, 1) for q in st.distribution_params)
+
+def _flat_batch(st: RolloutStorage) -> RolloutStorage.Batch:
+    """The whole rollout as one batch, (steps, envs) flattened to rows: what rsl-rl's minibatch generator indexes."""
+    return RolloutStorage.Batch(
+        observations=st.observations.flatten(0, 1), actions=st.actions.flatten(0, 1), values=st.values.flatten(0, 1),
+        advantages=st.advantages.flatten(0, 1), returns=st.returns.flatten(0, 1),
+        old_actions_log_prob=st.actions_log_prob.flatten(0, 1),
+        old_distribution_params=tuple(q.flatten(0, 1) for q in st.distribution_params))
 
 
 class BufferPins:
@@ -261,29 +263,28 @@ class GraphedMinibatchStep:
 
     WARMUP = 3
 
-    def __init__(self, alg: "ConquerPPO", rows: int, signature):
-        st, self.alg, self.rows, self.signature = alg.storage, alg, rows, signature
+    def __init__(self, alg: "ConquerPPO", flat: RolloutStorage.Batch, rows: int, signature):
+        self.alg, self.rows, self.signature = alg, rows, signature
 
-        def buf(t: torch.Tensor) -> torch.Tensor:
-            return torch.zeros((rows, *t.shape[2:]), dtype=t.dtype, device=t.device)
+        def rows_like(t: torch.Tensor) -> torch.Tensor:
+            return torch.zeros((rows, *t.shape[1:]), dtype=t.dtype, device=t.device)
 
-        obs = TensorDict({k: buf(v) for k, v in st.observations.items()}, batch_size=[rows], device=alg.device)
+        obs = TensorDict({k: rows_like(v) for k, v in flat.observations.items()}, batch_size=[rows], device=alg.device)
         self.batch = RolloutStorage.Batch(
-            observations=obs, actions=buf(st.actions), values=buf(st.values), advantages=buf(st.advantages),
-            returns=buf(st.returns), old_actions_log_prob=buf(st.actions_log_prob),
-            old_distribution_params=tuple(buf(q) for q in st.distribution_params))
+            observations=obs, old_distribution_params=tuple(rows_like(q) for q in flat.old_distribution_params),
+            **{f: rows_like(getattr(flat, f)) for f in _ROW_FIELDS})
         self.sums = torch.zeros(3, device=alg.device)
         self.pins = BufferPins([alg.actor, alg.critic])
         self.graph: torch.cuda.CUDAGraph | None = None
         self.calls, self.failed = 0, False
         self._side = torch.cuda.Stream(device=alg.device)
 
-    def gather(self, flat: _FlatRollout, idx: torch.Tensor) -> None:
-        """Copy the rollout rows `idx` into the static inputs (one index_select per tensor)."""
+    def gather(self, flat: RolloutStorage.Batch, idx: torch.Tensor) -> None:
+        """Copy the rollout rows `idx` (of `_flat_batch`) into the static inputs (one index_select per tensor)."""
         b = self.batch
         for k, dst in b.observations.items():
             torch.index_select(flat.observations[k], 0, idx, out=dst)
-        for name in ("actions", "values", "advantages", "returns", "old_actions_log_prob"):
+        for name in _ROW_FIELDS:
             torch.index_select(getattr(flat, name), 0, idx, out=getattr(b, name))
         for src, dst in zip(flat.old_distribution_params, b.old_distribution_params):
             torch.index_select(src, 0, idx, out=dst)

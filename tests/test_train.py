@@ -352,6 +352,34 @@ def test_buffer_pins_keep_a_rebound_normaliser_buffer_at_its_address():
     assert norm._std is std_before and torch.equal(norm._std, rebound)
 
 
+def test_graphed_step_gathers_rsl_rl_minibatches(tmp_path, monkeypatch):
+    """The graphed step's static inputs, filled by `gather` for one permutation, hold exactly the minibatches that
+    rsl-rl's generator yields for it (the input side of the CUDA graph, checked on the CPU)."""
+    from test_policy import SyntheticVecEnv  # noqa: E402
+
+    from conquer_rl.mappo import _ROW_FIELDS, ConquerRunner, GraphedMinibatchStep, _flat_batch, train_cfg
+
+    monkeypatch.setattr(torch.cuda, "Stream", lambda device=None: None)  # the side stream is only used by step()
+    cfg = train_cfg("go2", SyntheticVecEnv(2).layout, "base", MappoConfig(num_steps_per_env=8))
+    runner = ConquerRunner(SyntheticVecEnv(2), cfg, str(tmp_path), "cpu")
+    _rollout(runner)
+    alg, st = runner.alg, runner.alg.storage
+    rows = st.num_envs * st.num_transitions_per_env // alg.num_mini_batches
+    flat = _flat_batch(st)
+    graphed = GraphedMinibatchStep(alg, flat, rows, signature=None)
+    torch.manual_seed(5)
+    expected = list(st.mini_batch_generator(alg.num_mini_batches, 1))
+    torch.manual_seed(5)
+    indices = torch.randperm(alg.num_mini_batches * rows)
+    for i, want in enumerate(expected):
+        graphed.gather(flat, indices[i * rows:(i + 1) * rows])
+        got = graphed.batch
+        assert set(got.observations.keys()) == set(want.observations.keys())
+        assert all(torch.equal(got.observations[k], want.observations[k]) for k in want.observations.keys())
+        assert all(torch.equal(getattr(got, f), getattr(want, f)) for f in _ROW_FIELDS)
+        assert all(torch.equal(a, b) for a, b in zip(got.old_distribution_params, want.old_distribution_params))
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 def test_cuda_graph_update_takes_the_eager_update_steps(tmp_path):
     """ConquerPPO with its minibatch step captured as a CUDA graph (warm-up, capture, replays) takes the eager
