@@ -90,7 +90,7 @@ def _checkpoints(out: Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-def _latest_checkpoint(out: Path) -> Path | None:
+def latest_checkpoint(out: Path) -> Path | None:
     found = _checkpoints(out)
     return found[-1] if found else None
 
@@ -116,12 +116,14 @@ def make_vec_env(tasks, num_envs: int | None, device: str, seed: int):
 
 # --------------------------------------------------------------------------------------------------------------
 def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularizer=None,
-          compile: bool | None = None, copy_backbone: bool = True) -> dict:
+          compile: bool | None = None, copy_backbone: bool = True, init_optimizer: str | None = None) -> dict:
     """Run MAPPO for `cfg`, writing the run directory; returns the summary. `regularizer` (e.g. the EWC penalty)
     gets `install(runner)` before training. `compile` (default: on CUDA) runs the actor and critic networks through
     `torch.compile`, forward and backward: their ~10^3 small kernels per minibatch are launch-bound on a GPU. It is
     a speed setting, not part of the run's config (a run may resume with it changed). `copy_backbone=False` leaves
-    the frozen `cfg.backbone` out of the run directory (a stream's stages share the stream's own copy)."""
+    the frozen `cfg.backbone` out of the run directory (a stream's stages share the stream's own copy).
+    `init_optimizer` (an rsl-rl checkpoint of the same networks) starts Adam's moments and the adaptive learning rate
+    from that run's, so one policy passed through several runs keeps one optimizer (the `multitask` rounds)."""
     if cfg.mode not in TRAIN_MODES:
         raise ValueError(f"--mode {cfg.mode!r}: use one of {TRAIN_MODES}")
     if cfg.mode != "base" and not cfg.backbone:
@@ -152,6 +154,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         load_backbone(cfg.backbone, actor, critic)
     if cfg.init_skill:
         load_skill(cfg.init_skill, actor, critic)
+    if init_optimizer:
+        runner.load(init_optimizer, load_cfg={"optimizer": True})
     parent = backbone_hash(actor)
     compile = str(device).startswith("cuda") if compile is None else compile
     if compile:
@@ -165,7 +169,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
 
     summary = _load_summary(out) if resume else None
     if resume:
-        ckpt = _latest_checkpoint(out)
+        ckpt = latest_checkpoint(out)
         if ckpt is not None:
             runner.load(str(ckpt))
             runner.current_learning_iteration += 1

@@ -14,10 +14,11 @@ import pytest
 import torch
 
 from conquer_rl.continual import metrics
-from conquer_rl.continual.stream import Stream, StreamConfig
+from conquer_rl.continual.stream import Stream, StreamConfig, format_table
 from conquer_rl.library import SkillLibrary
 from conquer_rl.mappo import MappoConfig
 from conquer_rl.skills import SKILL_FORMAT, read_artifact
+from conquer_rl.train import latest_checkpoint
 
 TASKS = ("1d-cube-flat-point-mini", "2d-cuboid-flat-point-mini")
 ARGS = ["--stream", ",".join(TASKS), "--budget", "2", "--base-iterations", "2", "--num-envs", "8",
@@ -162,6 +163,23 @@ def test_finetune_is_measured(tmp_path):
     assert read_artifact(tmp_path / "ft" / state["skills"][TASKS[1]], SKILL_FORMAT)[1]["mode"] == "full"
     # measured, not assumed: the last row re-evaluates the shared policy on the first task
     assert state["R"][1][0] == pytest.approx(R[1, 0])
+
+
+def test_multitask_rounds_pass_one_policy_and_one_optimizer(tmp_path):
+    """`multitask`: rounds of one iteration rotate one policy through the tasks; each round continues the previous
+    round's Adam (its step count adds up over the rounds), and the printed table has one joint row and no FWT/BWT."""
+    cfg = config("multitask")
+    cfg.multitask_round = 1
+    s = Stream(cfg, tmp_path / "mt").run()
+    assert s["protocol"] == "final" and len(s["R"]) == 1 and s["fwt"] is None and s["bwt"] is None
+    assert s["final_sr"] == pytest.approx(np.mean(s["R"][0]))
+    table = format_table(s)
+    assert "joint policy" in table and "FWT n/a" in table
+    last = latest_checkpoint(tmp_path / "mt" / "stages" / "joint" / f"round01-{TASKS[1]}")
+    adam = torch.load(last, weights_only=True)["optimizer_state_dict"]["state"]
+    steps_per_iteration = cfg.mappo.num_learning_epochs * cfg.mappo.num_mini_batches
+    # 2 rounds x 2 tasks, 1 iteration each: 4 iterations of steps on one optimizer (a restarted Adam would have 16)
+    assert max(float(v["step"]) for v in adam.values()) == 4 * steps_per_iteration
 
 
 def test_memoised_evaluations_equal_fresh_ones(uninterrupted):

@@ -26,7 +26,8 @@ import numpy as np
 
 from ..mappo import MappoConfig, comparable_mappo
 from ..skills import BACKBONE_FORMAT, SKILL_FORMAT, read_artifact, write_skill_file
-from ..train import BASE_MIX, EvalEnvs, TrainConfig, card_name, load_policy, run_episodes, train, write_json
+from ..train import (BASE_MIX, EvalEnvs, TrainConfig, card_name, latest_checkpoint, load_policy, run_episodes, train,
+                     write_json)
 from . import metrics
 
 STREAMS = {
@@ -473,17 +474,21 @@ class Stream:
 
     def _joint_stage(self) -> None:
         """`multitask`: task-rotating joint training. Rounds of `multitask_round` iterations pass one shared policy
-        through all tasks until each task has had `budget` iterations; R is the single row of the final policy."""
+        through all tasks until each task has had `budget` iterations; R is the single row of the final policy.
+        Each round starts from the previous round's weights, critic included, and its optimizer (Adam's moments and
+        the adaptive learning rate): restarting Adam every few iterations would take its large first steps each time
+        (with restarts, the point-mini demo's 8-iteration rounds ended at a final SR of 24%, below the untrained
+        policy's 59%)."""
         d = self._begin("joint")
         per_round = self.cfg.multitask_round or max(1, self.cfg.budget // 5)
-        skill, spent, r = None, 0, 0
+        skill, optimizer, spent, r = None, None, 0, 0
         while spent < self.cfg.budget:
             n = min(per_round, self.cfg.budget - spent)
             for t in self.cfg.tasks:
                 run = d / f"round{r:02d}-{t}"
                 train(self._train_cfg([t], "full", n, self.backbone, skill), run, log=self.log,
-                      copy_backbone=False)
-                skill = str(run / "skill.safetensors")
+                      resume=self._resumable(run), copy_backbone=False, init_optimizer=optimizer)
+                skill, optimizer = str(run / "skill.safetensors"), str(latest_checkpoint(run))
             spent, r = spent + n, r + 1
         self.state["skills"]["joint"] = self._rel(skill)
         row = [self.success_rate(skill, t) for t in self.cfg.tasks]
@@ -526,9 +531,14 @@ def format_table(summary: dict) -> str:
     lines.append(f"{'stage / task':{w}s} " + " ".join(f"{j:>5d}" for j in range(len(tasks))))
     if summary.get("b"):
         lines.append(f"{'b (zero-shot)':{w}s} " + " ".join(f"{100 * v:5.1f}" for v in summary["b"]))
+    joint = summary.get("protocol") == "final"  # multitask: one row, the jointly trained policy
     for i, row in enumerate(summary["R"]):
-        lines.append(f"{tasks[i]:{w}s} " + " ".join(f"{100 * v:5.1f}" for v in row))
+        lines.append(f"{'joint policy' if joint else tasks[i]:{w}s} " + " ".join(f"{100 * v:5.1f}" for v in row))
     if "final_sr" in summary:
-        lines += ["", f"Final SR {100 * summary['final_sr']:.1f}%   FWT {100 * summary['fwt']:+.1f}%   "
-                      f"BWT {100 * summary['bwt']:+.1f}%   (task-aware BWT {100 * summary['bwt_task_aware']:+.1f}%)"]
+        def pct(key):
+            return "n/a" if summary.get(key) is None else f"{100 * summary[key]:+.1f}%"
+
+        lines += ["", f"Final SR {100 * summary['final_sr']:.1f}%   FWT {pct('fwt')}   BWT {pct('bwt')}"
+                  + ("   (one jointly trained policy: no stage order, so no FWT or BWT)" if joint
+                     else f"   (task-aware BWT {pct('bwt_task_aware')})")]
     return "\n".join(lines)
