@@ -477,8 +477,8 @@ class Stream:
         through all tasks until each task has had `budget` iterations; R is the single row of the final policy.
         Each round starts from the previous round's weights, critic included, and its optimizer (Adam's moments and
         the adaptive learning rate): restarting Adam every few iterations would take its large first steps each time
-        (with restarts, the point-mini demo's 8-iteration rounds ended at a final SR of 24%, below the untrained
-        policy's 59%)."""
+        (the point-mini demo's 8-iteration rounds: final SR 24% with restarts, below the untrained policy's 59%;
+        57% with one optimizer)."""
         d = self._begin("joint")
         per_round = self.cfg.multitask_round or max(1, self.cfg.budget // 5)
         skill, optimizer, spent, r = None, None, 0, 0
