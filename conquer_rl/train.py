@@ -154,8 +154,6 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         load_backbone(cfg.backbone, actor, critic)
     if cfg.init_skill:
         load_skill(cfg.init_skill, actor, critic)
-    if init_optimizer:
-        runner.load(init_optimizer, load_cfg={"optimizer": True})
     parent = backbone_hash(actor)
     compile = str(device).startswith("cuda") if compile is None else compile
     if compile:
@@ -168,12 +166,13 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
     eval_envs = EvalEnvs(device)
 
     summary = _load_summary(out) if resume else None
-    if resume:
-        ckpt = latest_checkpoint(out)
-        if ckpt is not None:
-            runner.load(str(ckpt))
-            runner.current_learning_iteration += 1
-            log(f"resuming {out} from {ckpt.name} (iteration {runner.current_learning_iteration})")
+    ckpt = latest_checkpoint(out) if resume else None
+    if ckpt is not None:  # its optimizer state supersedes `init_optimizer`
+        runner.load(str(ckpt))
+        runner.current_learning_iteration += 1
+        log(f"resuming {out} from {ckpt.name} (iteration {runner.current_learning_iteration})")
+    elif init_optimizer:
+        runner.load(init_optimizer, load_cfg={"optimizer": True})
     summary = summary or {"tasks": list(cfg.tasks), "task": cfg.tasks[0] if len(cfg.tasks) == 1 else "+".join(cfg.tasks),
                           "mode": cfg.mode, "seed": cfg.seed, "card": card_name(device), "gpus": world,
                           "num_worlds": sum(e.num_envs for e in envs) * world, "evaluations": [],
