@@ -4,6 +4,10 @@ physics-only throughput of the same scene in the same process, on one device.
     python benchmarks/env_throughput.py --device cuda --worlds 4096 --robots 1 2 3 --out benchmarks/results/env.json
 
 `--compile both` (default) times the env with its observation/reward terms eager and through `torch.compile`.
+`--check-actions deferred` (default) is the training configuration (`conquer_rl.train` builds its envs so): NaN
+actions are counted on the device, no host round trip per step. `raise` is `PushEnv`'s default for interactive use:
+one `bool(isfinite(actions).all())` per step, a host sync that drains the GPU queue every step. The host syncs torch
+sees inside 20 timed-configuration steps are counted (`torch.cuda.set_sync_debug_mode`) and reported per step.
 """
 
 import argparse
@@ -11,6 +15,7 @@ import json
 import os
 import sys
 import time
+import warnings
 
 import torch
 import warp as wp
@@ -23,6 +28,20 @@ from conquer_sim.tasks import make_task
 TASK_FOR = {1: ("cube", (1.0, 1.0, 0.8), 5.0), 2: ("cuboid", (2.0, 1.0, 0.6), 20.0), 3: ("cuboid", (2.4, 1.2, 0.6), 30.0)}
 
 
+def count_host_syncs(env, acts, steps: int = 20) -> float:
+    """Host synchronisations torch reports per `env.step` (Warp's own syncs are not seen; `Simulator.step` has none)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            for k in range(steps):
+                env.step(acts[k % len(acts)])
+        finally:
+            torch.cuda.set_sync_debug_mode(0)
+    wp.synchronize_device(env.sim.device)
+    return sum("synchroniz" in str(w.message) for w in caught) / steps
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--device", default="cuda")
@@ -32,6 +51,7 @@ def main():
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--out", default=None)
     p.add_argument("--compile", choices=["on", "off", "both"], default="both")
+    p.add_argument("--check-actions", choices=["deferred", "raise"], nargs="+", default=["deferred"])
     a = p.parse_args()
     quiet_warp()
     results = []
@@ -39,8 +59,10 @@ def main():
         shape, size, mass = TASK_FOR[r]
         spec = make_task(r, shape, size, mass, a.terrain)
         phys = hold_pose(spec, a.worlds, 1.0, a.device, timed_steps=a.steps)
-        for compiled in {"on": [True], "off": [False], "both": [False, True]}[a.compile]:
-            env = PushEnv(spec, num_envs=a.worlds, device=a.device, compile=compiled)
+        for compiled, check in [(c, k) for c in {"on": [True], "off": [False], "both": [False, True]}[a.compile]
+                                for k in a.check_actions]:
+            env = PushEnv(spec, num_envs=a.worlds, device=a.device, compile=compiled,
+                          check_actions=True if check == "raise" else "deferred")
             g = torch.Generator(device=env.device).manual_seed(0)
             acts = [torch.randn(env.num_envs, env.num_robots, env.action_dim, generator=g, device=env.device) * 0.3
                     for _ in range(8)]
@@ -49,6 +71,7 @@ def main():
                 env.step(acts[k % 8])
             wp.synchronize_device(env.sim.device)
             warmup_s = time.perf_counter() - t0
+            syncs = count_host_syncs(env, acts) if env.device.type == "cuda" else None
             t0 = time.perf_counter()
             for k in range(a.steps):
                 env.step(acts[k % 8])
@@ -57,6 +80,7 @@ def main():
             rate = a.steps * a.worlds / dt
             rep = {"task": spec.task_id, "num_robots": r, "num_envs": a.worlds, "terrain": a.terrain,
                    "device": str(env.device), "device_name": phys["device_name"], "compiled": compiled,
+                   "check_actions": check, "host_syncs_per_step": syncs,
                    "warmup_s": round(warmup_s, 1), "steps": a.steps, "step_ms": round(dt / a.steps * 1e3, 3),
                    "env_steps_per_s": round(rate, 1), "robot_steps_per_s": round(rate * r, 1),
                    "physics_only_steps_per_s": phys["control_steps_per_s"],
