@@ -65,7 +65,8 @@ def main():
     a = p.parse_args()
     quiet_warp()
     shape, size, mass = TASK_FOR[a.robots]
-    env = PushEnv(make_task(a.robots, shape, size, mass, "flat"), num_envs=a.worlds, device=a.device)
+    env = PushEnv(make_task(a.robots, shape, size, mass, "flat"), num_envs=a.worlds, device=a.device,
+                  check_actions="deferred")  # as training builds its envs: no host sync per step
     sync = torch.cuda.synchronize if env.device.type == "cuda" else (lambda: None)
     step = rollout_step(env) if a.policy else random_step(env)
     for _ in range(20):  # compile, capture the physics graph
