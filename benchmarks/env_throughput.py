@@ -15,7 +15,6 @@ import json
 import os
 import sys
 import time
-import warnings
 
 import torch
 import warp as wp
@@ -24,22 +23,20 @@ from conquer_sim import quiet_warp
 from conquer_sim.check import hold_pose
 from conquer_sim.env import PushEnv
 from conquer_sim.tasks import make_task
+from cuda_syncs import count_host_syncs
 
 TASK_FOR = {1: ("cube", (1.0, 1.0, 0.8), 5.0), 2: ("cuboid", (2.0, 1.0, 0.6), 20.0), 3: ("cuboid", (2.4, 1.2, 0.6), 30.0)}
 
 
-def count_host_syncs(env, acts, steps: int = 20) -> float:
-    """Host synchronisations torch reports per `env.step` (Warp's own syncs are not seen; `Simulator.step` has none)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        torch.cuda.set_sync_debug_mode("warn")
-        try:
-            for k in range(steps):
-                env.step(acts[k % len(acts)])
-        finally:
-            torch.cuda.set_sync_debug_mode(0)
+def host_syncs_per_step(env, acts, steps: int = 20) -> float:
+    """Host synchronisations torch reports per `env.step` (`Simulator.step` itself has none)."""
+    def run():
+        for k in range(steps):
+            env.step(acts[k % len(acts)])
+
+    syncs = count_host_syncs(run)
     wp.synchronize_device(env.sim.device)
-    return sum("synchroniz" in str(w.message) for w in caught) / steps
+    return syncs / steps
 
 
 def main():
@@ -71,7 +68,7 @@ def main():
                 env.step(acts[k % 8])
             wp.synchronize_device(env.sim.device)
             warmup_s = time.perf_counter() - t0
-            syncs = count_host_syncs(env, acts) if env.device.type == "cuda" else None
+            syncs = host_syncs_per_step(env, acts) if env.device.type == "cuda" else None
             t0 = time.perf_counter()
             for k in range(a.steps):
                 env.step(acts[k % 8])

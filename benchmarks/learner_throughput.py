@@ -13,7 +13,6 @@ compares directly with env-steps/s.
 import argparse
 import json
 import time
-import warnings
 
 import torch
 from tensordict import TensorDict
@@ -21,6 +20,7 @@ from tensordict import TensorDict
 from conquer_rl.mappo import ConquerRunner, MappoConfig, train_cfg
 from conquer_rl.train import compile_networks, use_tf32
 from conquer_sim.embodiment import EMBODIMENTS, team_dim
+from cuda_syncs import count_host_syncs
 
 
 class RolloutOnlyEnv:
@@ -89,12 +89,7 @@ def time_updates(runner, device: str, updates: int) -> dict:
     syncs = None
     if device.startswith("cuda"):
         restore()
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            torch.cuda.set_sync_debug_mode("warn")
-            alg.update()
-            torch.cuda.set_sync_debug_mode(0)
-        syncs = sum("synchroniz" in str(w.message) for w in caught)
+        syncs = count_host_syncs(alg.update)
     times.sort()
     return {"update_s_median": times[len(times) // 2], "update_s_min": times[0], "host_syncs": syncs}
 
