@@ -1,5 +1,7 @@
 """Full env step throughput (random actions; observations, rewards, terminations and resets included) next to the
-physics-only throughput of the same scene in the same process, on one device.
+physics-only throughput of the same scene in the same process, on one device, twice: held at the default pose
+(`physics_only_steps_per_s`, `conquer check-env`'s figure) and driven by the same random actions from the same reset
+(`physics_same_actions_steps_per_s`: the env's physics half alone, in the full step's state distribution).
 
     python benchmarks/env_throughput.py --device cuda --worlds 4096 --robots 1 2 3 --out benchmarks/results/env.json
 
@@ -39,6 +41,22 @@ def host_syncs_per_step(env, acts, steps: int = 20) -> float:
     return syncs / steps
 
 
+def physics_under_actions(env, acts, steps: int) -> float:
+    """Control steps/s of the env's physics half alone (`PushEnv._actuate`: action check and targets, one decimated
+    physics step) under the benchmark's random actions from a fresh reset, with the full step's warm-up: the physics
+    in the full step's own state distribution, without observations, rewards, terminations or resets. Held at the
+    default pose (`hold_pose`) the solver converges in fewer iterations than under random joint targets."""
+    env.reset()
+    for k in range(40):  # the full step's measurement starts after 20 warm-up and 20 sync-counting steps
+        env._actuate(acts[k % len(acts)])
+    wp.synchronize_device(env.sim.device)
+    t0 = time.perf_counter()
+    for k in range(steps):
+        env._actuate(acts[k % len(acts)])
+    wp.synchronize_device(env.sim.device)
+    return steps * env.num_envs / (time.perf_counter() - t0)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--device", default="cuda")
@@ -75,6 +93,7 @@ def main():
             wp.synchronize_device(env.sim.device)
             dt = time.perf_counter() - t0
             rate = a.steps * a.worlds / dt
+            same = physics_under_actions(env, acts, a.steps)
             rep = {"task": spec.task_id, "num_robots": r, "num_envs": a.worlds, "terrain": a.terrain,
                    "device": str(env.device), "device_name": phys["device_name"], "compiled": compiled,
                    "check_actions": check, "host_syncs_per_step": syncs,
@@ -82,6 +101,8 @@ def main():
                    "env_steps_per_s": round(rate, 1), "robot_steps_per_s": round(rate * r, 1),
                    "physics_only_steps_per_s": phys["control_steps_per_s"],
                    "ratio_to_physics": round(rate / phys["control_steps_per_s"], 3),
+                   "physics_same_actions_steps_per_s": round(same, 1),
+                   "ratio_to_physics_same_actions": round(rate / same, 3),
                    "nan_resets": int(env.nan_resets), "episodes_done": int(env.episodes_done)}
             print("RESULT", json.dumps(rep), flush=True)
             results.append(rep)

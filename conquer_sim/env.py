@@ -339,13 +339,18 @@ class PushEnv:
             world = torch.stack([c * cmd[..., 0] - s * cmd[..., 1], s * cmd[..., 0] + c * cmd[..., 1], cmd[..., 2]], -1)
             self.target_qd[self.dof_idx] = world
 
-    def step(self, actions: torch.Tensor):
+    def _actuate(self, actions: torch.Tensor):
+        """The physics half of `step`: check and store the actions, write the joint targets (or velocity commands),
+        interval events, one decimated physics step."""
         a = self._validate(actions)
         self.last_actions.copy_(self.actions)
         self.actions.copy_(a)
         self._apply_actions(a)
         ev.apply_interval(self)
         self.sim.step()
+
+    def step(self, actions: torch.Tensor):
+        self._actuate(actions)
         reward, terminated, time_out, info = self._evaluate_step()
         # auto-reset, then one observation of every world: reset worlds show their new episode (rsl-rl / Isaac Lab
         # convention; rsl-rl bootstraps time-outs from the values it already has, so no terminal observation is kept)
