@@ -114,9 +114,15 @@ class PushEnv:
         self._evaluate_step = fused(self._evaluate, compile)
         self._observe_all = fused(self._observe, compile)
         self._start_episodes = fused(self._new_episodes, compile)
-        """The work around the physics (~750 small torch ops per step in eager mode) as three `torch.compile` units
-        on CUDA (evaluation, observation, episode starts), where eager ops are launch-bound; eager on CPU, where
-        kernel fusion buys little and compiling costs."""
+        self._record_episode_ends = fused(self._episode_bookkeeping, compile)
+        """The work around the physics (~750 small torch ops per step in eager mode) as four `torch.compile` units
+        on CUDA (evaluation, episode statistics, observation, episode starts), where eager ops are launch-bound;
+        eager on CPU, where kernel fusion buys little and compiling costs. The episode statistics (sums over all
+        worlds) are a unit of their own: compiled inside the evaluation, their reductions to a few scalars took
+        the per-world evaluation into their kernel (Inductor fuses producers of a reduction's size into it; on CPU
+        the evaluation is one fused kernel), and on an H100 that one reduction kernel, named after the
+        evaluation's ops, took 168.5 us of the unit's 208 us per step at 4096 worlds
+        (`benchmarks/results/env_profile_h100_flat4096_r1_deferred.txt`)."""
         ev.apply_startup(self)
         self.reset()
 
@@ -351,15 +357,19 @@ class PushEnv:
 
     def step(self, actions: torch.Tensor):
         self._actuate(actions)
-        reward, terminated, time_out, info = self._evaluate_step()
+        reward, terminated, time_out, ends, team_terms = self._evaluate_step()
+        info = self._record_episode_ends(*ends)
+        info["time_outs"] = time_out
+        info["reward_terms"] = dict(zip(self.term_names, team_terms.unbind(0)))
         # auto-reset, then one observation of every world: reset worlds show their new episode (rsl-rl / Isaac Lab
         # convention; rsl-rl bootstraps time-outs from the values it already has, so no terminal observation is kept)
         self._reset_worlds(info["episode_done"])
         return self._observe_all(), reward, terminated, time_out, info
 
     def _evaluate(self):
-        """After the physics step: success rule, terminations, the 16 reward terms and the episode bookkeeping.
-        Pure torch over the env's buffers (compiled on CUDA as one unit)."""
+        """After the physics step, per world: success rule, terminations and the 16 reward terms; returns reward,
+        terminated, time_out, the episode ends for `_episode_bookkeeping` and the team-mean terms (K, E). Pure torch
+        over the env's buffers (compiled on CUDA as one unit)."""
         self.contact_stale.zero_()
         self.episode_step += 1
         st = self._gather()
@@ -414,16 +424,15 @@ class PushEnv:
         reward = torch.where(nonfinite[:, None], 0.0, reward)
         terminated = success | fall | nonfinite
         done = terminated | time_out
-        info = self._episode_bookkeeping(done, success, fall, time_out, nonfinite)
-        info["time_outs"] = time_out
-        info["reward_terms"] = dict(zip(self.term_names, team_terms.unbind(0)))
-        return reward, terminated, time_out, info
+        return reward, terminated, time_out, (done, success, fall, time_out, nonfinite), team_terms
 
     def _observe(self) -> dict:
         """The observation groups of every world, NaN-free (a broken world's observation never reaches a learner)."""
         return {k: v.nan_to_num(0.0, 0.0, 0.0) for k, v in obs_terms.tokens(self._gather(), self.embodiment).items()}
 
     def _episode_bookkeeping(self, done, success, fall, time_out, broken) -> dict:
+        """The finished episodes' statistics (sums over the worlds, decayed means for `info['log']`) and counters;
+        the step's `info`. Pure torch (compiled on CUDA as one unit)."""
         d = done.float()
         self.nan_resets += broken.sum()
         self.episodes_done += done.sum()

@@ -204,6 +204,7 @@ def test_compiled_step_matches_eager(task):
     twin._evaluate_step = torch.compile(twin._evaluate, backend="eager", fullgraph=True)
     twin._observe_all = torch.compile(twin._observe, backend="eager", fullgraph=True)
     twin._start_episodes = torch.compile(twin._new_episodes, backend="eager", fullgraph=True)
+    twin._record_episode_ends = torch.compile(twin._episode_bookkeeping, backend="eager", fullgraph=True)
     g = torch.Generator().manual_seed(0)
     for k in range(9):
         a = torch.rand(3, envs[0].num_robots, envs[0].action_dim, generator=g) * 2 - 1
