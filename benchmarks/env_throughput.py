@@ -45,7 +45,8 @@ def physics_under_actions(env, acts, steps: int) -> float:
     """Control steps/s of the env's physics half alone (`PushEnv._actuate`: action check and targets, one decimated
     physics step) under the benchmark's random actions from a fresh reset, with the full step's warm-up: the physics
     in the full step's own state distribution, without observations, rewards, terminations or resets. Held at the
-    default pose (`hold_pose`) the solver converges in fewer iterations than under random joint targets."""
+    default pose (`hold_pose`) the physics is cheaper: 3.43 against 4.997 ms per control step on an H100 (4096
+    worlds, 1 robot; the second figure from `env_profile.py` after random-action steps)."""
     env.reset()
     for k in range(40):  # the full step's measurement starts after 20 warm-up and 20 sync-counting steps
         env._actuate(acts[k % len(acts)])
