@@ -6,7 +6,10 @@ part only), so a fresh device machine loads them instead of compiling them (its 
 A scene is built and stepped on the CPU with 2 worlds, which creates every kernel its modules hold (Newton and
 MuJoCo-Warp generate some per model) and loads those modules; each loaded module is then compiled for sm_90 with
 Warp's NVRTC (`wp.compile_aot_module`, no GPU needed) at its CUDA block size. A module whose kernels differ on CUDA
-(device-dependent code) has another hash there: only a cache miss, compiled on the device as before.
+(device-dependent code) has another hash there: only a cache miss, compiled on the device as before. Checked at
+stop 14 against an H100's saved cache: the modules compiled here for 1d-cube-flat (62) and 2d/3d-cuboid-flat (69)
+are all in it under the same hashes; the device also built 27 that no CPU scene loads (Newton's narrow phase at
+CUDA block sizes, MuJoCo-Warp's tiled solver kernels), which only a device's own cache (`KCACHE=save`) carries.
 
     python benchmarks/warp_aot_cache.py --out .device-wheels/kc [--tasks 1d-cube-flat ...]   (default: the 14)
 then `bash benchmarks/device_parts.sh` carries the parts to the device machine, which restores them first.
