@@ -21,7 +21,7 @@ LIMIT=${LIMIT:-480}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 timeout "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
   | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model\|^\s*Episode_Reward/" >> "$RUN/stream.log" || true
-grep -E "^\[(stream|eval)\]|^resuming|Error|error" "$RUN/stream.log" | tail -30 || true  # no match must not end the call before its archive is written
+grep -E "^\[(stream|eval|train)\]|^resuming|Error|error" "$RUN/stream.log" | tail -30 || true  # no match must not end the call before its archive is written
 # what a resumed stream needs and the results keep, no more (the device tool returns a limited size, and the results
 # are carried with every later call): the newest checkpoint of the unfinished stage only, no copy of a retrieved
 # skill once its stage is finished, no stages/routing/ (the stream regenerates those files byte for byte)

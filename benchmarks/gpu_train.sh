@@ -17,7 +17,7 @@ fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 timeout "$LIMIT" python3 -m conquer_rl.cli train --device cuda --iterations "$ITERS" --out "$RUN" $RESUME "$@" 2>&1 \
   | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model" >> "$RUN/train.log" || true
-grep -E "^\[eval\]|resuming|Error|error" "$RUN/train.log" | tail -20 || true  # no match (no evaluation) must not end the call before its archive
+grep -E "^\[(eval|train)\]|resuming|Error|error" "$RUN/train.log" | tail -20 || true  # no match (no evaluation) must not end the call before its archive
 tail -c 600 "$RUN/train.log"
 # one archive: the device tool returns a limited number of files per call
 tar cf "$OUT/$NAME.tar" -C "$OUT" "$NAME" && rm -rf "$RUN"

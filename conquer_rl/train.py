@@ -145,7 +145,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
 
     torch.manual_seed(cfg.seed + rank)
     use_tf32(device)
+    t_build = time.perf_counter()
     view, envs = make_vec_env(cfg.tasks, cfg.num_envs, device, cfg.seed + 100_003 * rank)
+    envs_s = time.perf_counter() - t_build
     emb = envs[0].embodiment.name
     runner = ConquerRunner(view, train_cfg(emb, view.layout, cfg.mode, cfg.mappo), log_dir=str(out) if rank == 0
                            else None, device=device)
@@ -161,6 +163,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         compile = compile_networks(actor, critic, view.get_observations(), rows, log)
     if regularizer is not None:
         regularizer.install(runner)
+    log(f"[train] {sum(e.num_envs for e in envs)} worlds of {len(envs)} task(s) built in {envs_s:.1f} s, ready to "
+        f"train in {time.perf_counter() - t_build:.1f} s")  # the start-up cost of every (GPU) call
     timing = {"collect_s": 0.0, "learn_s": 0.0}
     _time_iterations(runner, timing)
     eval_envs = EvalEnvs(device)
@@ -426,17 +430,21 @@ class EvalEnvs:
     def __init__(self, device: str):
         self.device = device
         self._envs: dict[tuple[str, int], object] = {}
+        self.build_s = 0.0
+        """Seconds the last `start` spent building its env (0 for a reused one)."""
 
     def start(self, task: str, episodes: int, seed: int):
         """(env, first observations) of an evaluation: the reused env reseeded, or a new one."""
         from conquer_sim.env import PushEnv
 
-        env = self._envs.get((task, episodes))
+        env, t0 = self._envs.get((task, episodes)), time.perf_counter()
         if env is None:
             env = self._envs[(task, episodes)] = PushEnv(task, num_envs=episodes, device=self.device, seed=seed,
                                                          compile=False)
+            self.build_s = time.perf_counter() - t0
         else:
             env.reseed(seed)
+            self.build_s = 0.0
         return env, env.reset()
 
 

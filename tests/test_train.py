@@ -82,7 +82,8 @@ def test_sigterm_ends_training_after_the_iteration_checkpointed_and_resumable(tm
     monkeypatch.undo()
     lines = []
     s = train(cfg, out, resume=True, log=lines.append)
-    assert "resuming" in lines[0] and "(iteration 2)" in lines[0], lines
+    assert lines[0].startswith("[train] 4 worlds of 1 task(s) built in "), lines  # the call's start-up cost
+    assert "resuming" in lines[1] and "(iteration 2)" in lines[1], lines
     assert s["iterations"] == 4 and s["env_steps"] == 4 * 4 * 4
 
 
@@ -108,7 +109,7 @@ def test_resume_counts_iterations_of_a_checkpoint_newer_than_the_summary(tmp_pat
     monkeypatch.undo()
     lines = []
     s = train(cfg, out, resume=True, log=lines.append)
-    assert "(iteration 5)" in lines[0], lines
+    assert "(iteration 5)" in lines[1], lines  # after the start-up line
     assert s["iterations"] == 8 and s["env_steps"] == 8 * 4 * 4
 
 

@@ -342,7 +342,8 @@ class Stream:
         actor = load_policy(skill, task, self.backbone, self.cfg.device)
         r = run_episodes(actor.merged_net().to(self.cfg.device), task, self.cfg.eval_episodes, self.cfg.device,
                          self.cfg.eval_seed, facts=facts, envs=self._eval_envs)
-        self.log(f"[eval] {task} with {self._rel(skill)}: SR {r['sr']:.3f} ({time.perf_counter() - t0:.1f} s)")
+        built = f", env built in {self._eval_envs.build_s:.1f} s" if self._eval_envs.build_s else ""
+        self.log(f"[eval] {task} with {self._rel(skill)}: SR {r['sr']:.3f} ({time.perf_counter() - t0:.1f} s{built})")
         self._last_return = r["mean_return"]
         self._evals[key] = {"sr": r["sr"], "mean_return": r["mean_return"], "skill": self._rel(skill), "task": task}
         write_json(self._evals_path, self._evals)
