@@ -100,7 +100,8 @@ def main():
     lines.append(f"profiled: wall {1e3 * pwall / a.steps:.3f} ms/step, GPU kernel time {gpu_us / 1e3 / a.steps:.3f} "
                  f"ms/step (busy {gpu_us / 1e6 / pwall:.0%})")
     key = "self_device_time_total" if env.device.type == "cuda" else "self_cpu_time_total"
-    lines.append(ev.table(sort_by=key, row_limit=60, max_name_column_width=90))  # every env kernel, not only the solver's
+    # 60 rows: every env kernel, not only the solver's
+    lines.append(ev.table(sort_by=key, row_limit=60, max_name_column_width=90))
     lines.append(ev.table(sort_by="self_cpu_time_total", row_limit=20, max_name_column_width=70))
     text = "\n".join(lines)
     print(text)
