@@ -319,3 +319,25 @@ def test_backtest_on_a_stream_library(uninterrupted, tmp_path, capsys):
     assert s.measured_sr("1d-cube-rough", TASKS[0]) is None
     for m in out["misses"]:
         assert m["sr_own"] == s.measured_sr(m["task_id"], m["task_id"])
+
+
+def test_go2_stream_runs_the_gpu_streams_path_on_cpu(tmp_path, monkeypatch):
+    """The canonical stream's code path with the `go2` embodiment, as the GPU stream runs it, in miniature: a base
+    stage over a 1- and a 2-robot task, then a flat single-robot and a rough team stage, each with its evaluation
+    row, facts descriptions and library write (the point streams above do not reach Go2 scenes, rough terrain or the
+    Go2 describer facts). Episodes are cut to 100 control steps (2 s), so a failed evaluation episode is short."""
+    from conquer_sim.tasks import TaskSpec
+
+    monkeypatch.setattr(TaskSpec, "max_episode_steps", property(lambda spec: 100))
+    tasks = ("1d-cube-flat", "2d-cuboid-rough")
+    cfg = StreamConfig(stream=",".join(tasks), tasks=tasks, budget=1, base_iterations=1, num_envs=2,
+                       eval_episodes=2, descriptions=2, mappo=MappoConfig(num_steps_per_env=4))
+    s = Stream(cfg, tmp_path / "go2").run()
+    assert np.array(s["R"]).shape == (2, 2) and len(s["b"]) == 2 and s["stages_done"] == len(tasks)
+    lib = SkillLibrary.open(tmp_path / "go2" / "library")
+    by_task = {e.task_id: e for e in lib.entries()}
+    assert set(by_task) == set(tasks)
+    assert by_task["2d-cuboid-rough"].facts == {"num_robots": 2, "shape": "cuboid", "terrain": "rough"}
+    assert by_task["2d-cuboid-rough"].metadata["team_size"] == 2
+    texts = lib.load_texts(by_task["2d-cuboid-rough"].id)
+    assert len(texts) == 2 and all(t.startswith("Two robot dogs on rough terrain push") for t in texts), texts
