@@ -118,11 +118,11 @@ class PushEnv:
         """The work around the physics (~750 small torch ops per step in eager mode) as four `torch.compile` units
         on CUDA (evaluation, episode statistics, observation, episode starts), where eager ops are launch-bound;
         eager on CPU, where kernel fusion buys little and compiling costs. The episode statistics (sums over all
-        worlds) are a unit of their own: compiled inside the evaluation, their reductions to a few scalars took
-        the per-world evaluation into their kernel (Inductor fuses producers of a reduction's size into it; on CPU
-        the evaluation is one fused kernel), and on an H100 that one reduction kernel, named after the
-        evaluation's ops, took 168.5 us of the unit's 208 us per step at 4096 worlds
-        (`benchmarks/results/env_profile_h100_flat4096_r1_deferred.txt`)."""
+        worlds) are a unit of their own: compiled inside the evaluation, their reductions to a few scalars appear
+        to have taken the per-world evaluation into their kernel (Inductor fuses producers of a reduction's size
+        into it; on CPU the evaluation was one fused kernel): on an H100 one reduction kernel named after the
+        evaluation's ops took 168.5 us of the unit's 208 us per step at 4096 worlds
+        (`benchmarks/results/env_profile_h100_flat4096_r1_deferred.txt`; the split is not yet timed on a GPU)."""
         ev.apply_startup(self)
         self.reset()
 
