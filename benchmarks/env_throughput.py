@@ -48,7 +48,7 @@ def physics_under_actions(env, acts, steps: int) -> float:
     default pose (`hold_pose`) the physics is cheaper: 3.43 against 4.997 ms per control step on an H100 (4096
     worlds, 1 robot; the second figure from `env_profile.py` after random-action steps)."""
     env.reset()
-    for k in range(40):  # the full step's measurement starts after 20 warm-up and 20 sync-counting steps
+    for k in range(40):  # on CUDA the full step is timed after 20 warm-up and 20 sync-counting steps
         env._actuate(acts[k % len(acts)])
     wp.synchronize_device(env.sim.device)
     t0 = time.perf_counter()
