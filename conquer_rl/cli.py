@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from .pretrained import POINT_MINI_BACKBONE
@@ -48,8 +49,6 @@ def _cmd_check_env(args) -> int:
 
 
 def _quiet_warp() -> None:
-    import os
-
     if not os.environ.get("CONQUER_VERBOSE"):
         from conquer_sim import quiet_warp
 
@@ -107,6 +106,12 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def default_eval_workers(device: str, tasks: int) -> int:
+    """1 on CPU (the simulation already uses the cores); on a GPU one evaluation process per task, up to the machine's
+    cores less 2 (an evaluation of 128 small worlds is bound by one core's launches, the GPU is mostly idle)."""
+    return 1 if device == "cpu" else max(1, min(tasks, (os.cpu_count() or 2) - 2))
+
+
 def _cmd_stream(args) -> int:
     import torch
 
@@ -136,7 +141,8 @@ def _cmd_stream(args) -> int:
                        num_envs=args.num_envs or (64 if point else None),
                        base_iterations=base_iterations, base_init=base_init,
                        eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo,
-                       resume_within_stage=device.startswith("cuda"))
+                       resume_within_stage=device.startswith("cuda"),
+                       eval_workers=args.eval_workers or default_eval_workers(device, len(tasks)))
     out = args.out or f"runs/stream-{stream.replace('/', '_')}-{args.method}-s{args.seed}"
     summary = Stream(cfg, out).run()
     print(format_table(summary))
@@ -235,6 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
                                         "point-mini streams)")
     st.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
     st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
+    st.add_argument("--eval-workers", type=int, help="processes evaluating a row of R at once (default: 1 on CPU; "
+                                                     "on a GPU one per task, up to the cores less 2)")
     st.add_argument("--rollout", type=int, help="steps per env per iteration")
     st.add_argument("--save-interval", type=int, help="iterations between checkpoints (default 50); a GPU stage "
                                                       "killed mid-way resumes from its last one")

@@ -215,6 +215,29 @@ def test_a_moved_stream_reads_its_files_and_memo(uninterrupted, tmp_path, monkey
     assert s.write_summary()["R"] == json.loads((uninterrupted / "summary.json").read_text())["R"]
 
 
+def test_worker_processes_evaluate_as_the_stream_process_does(uninterrupted, tmp_path):
+    """`eval_workers`: the run's evaluations redone in 2 worker processes (a task's evaluations in one worker,
+    whose env is reused) give the serial run's SR and mean return bit for bit; the worker count is speed only, so the
+    run reopens under another."""
+    import shutil
+
+    run = tmp_path / "pooled"
+    shutil.copytree(uninterrupted, run)
+    serial = json.loads((run / "evals.json").read_text())
+    (run / "evals.json").unlink()
+    cfg = Stream.open(run).cfg
+    cfg.eval_workers = 2
+    s = Stream(cfg, run)
+    try:
+        s.evaluate_many([(str(run / v["skill"]), v["task"]) for v in serial.values()])
+    finally:
+        s._pool.close()
+    pooled = json.loads((run / "evals.json").read_text())
+    assert len(serial) >= 4 and pooled.keys() == serial.keys()
+    for k, v in serial.items():
+        assert (pooled[k]["sr"], pooled[k]["mean_return"]) == (v["sr"], v["mean_return"]), v
+
+
 def test_base_stage_warm_starts_from_a_backbone(uninterrupted, tmp_path, monkeypatch):
     """`base_init`: theta starts from the given backbone (another seed's fresh theta would be far from it)."""
     import dataclasses

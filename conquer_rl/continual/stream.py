@@ -104,6 +104,9 @@ class StreamConfig:
     resume_within_stage: bool = False
     """Continue an interrupted stage's training from its last rsl-rl checkpoint instead of restarting the stage (for
     GPU calls shorter than one stage; the resumed stage is then not bit-identical to an uninterrupted one)."""
+    eval_workers: int = 1
+    """Worker processes for the evaluations of a row of R (`eval_pool`; 1: in the stream's process). Speed only:
+    any count gives the same results, and a run resumes under another."""
     mappo: MappoConfig = field(default_factory=MappoConfig)
 
     def to_json(self) -> dict:
@@ -113,9 +116,10 @@ class StreamConfig:
 
 
 def _comparable(config: dict) -> dict:
-    """A stream config as a resume compares it: without the device and the PPO settings that change speed, not
-    results, and with PPO settings added after the run began read as their defaults (`comparable_mappo`)."""
-    c = {k: v for k, v in config.items() if k != "device"}
+    """A stream config as a resume compares it: without the device, the evaluation workers and the PPO settings that
+    change speed, not results, and with PPO settings added after the run began read as their defaults
+    (`comparable_mappo`)."""
+    c = {k: v for k, v in config.items() if k not in ("device", "eval_workers")}
     c["mappo"] = comparable_mappo(c.get("mappo"))
     return c
 
@@ -160,6 +164,7 @@ class Stream:
         self._evals_path = self.out / "evals.json"
         self._evals = json.loads(self._evals_path.read_text()) if self._evals_path.is_file() else {}
         self._eval_envs = EvalEnvs(cfg.device)
+        self._pool = None
         self._wall_mark = time.perf_counter()
 
     @classmethod
@@ -291,6 +296,14 @@ class Stream:
         t0 = self._wall_mark = time.perf_counter()
         joint = self.cfg.method == "multitask"
         stages = ["base"] + (["joint"] if joint else [f"{i:02d}-{t}" for i, t in enumerate(self.cfg.tasks)])
+        try:
+            self._run_stages(stages, t0)
+        finally:
+            if self._pool is not None:
+                self._pool.close()
+        return self.write_summary()
+
+    def _run_stages(self, stages: list[str], t0: float) -> None:
         for k, stage in enumerate(stages):
             if stage in self.state["done"]:
                 continue
@@ -307,7 +320,6 @@ class Stream:
             self._commit(stage)
             remaining = len(stages) - k - 1
             self.log(f"[stream] finished {stage}; ETA {remaining * (time.perf_counter() - t0) / done_now:.0f} s")
-        return self.write_summary()
 
     def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None) -> TrainConfig:
         # the stream evaluates every skill itself (eval_episodes=0); a stage that may be resumed on a GPU writes its
@@ -323,7 +335,9 @@ class Stream:
               log=self.log, resume=self._resumable(d))
         self.state["backbone"] = self._rel(d / "backbone.safetensors")
         self.state["base_skill"] = self._rel(d / "skill.safetensors")
-        self.state["b"] = [self.success_rate(self._abs(self.state["base_skill"]), t) for t in self.cfg.tasks]
+        base_skill = self._abs(self.state["base_skill"])
+        self.evaluate_many([(base_skill, t) for t in self.cfg.tasks])
+        self.state["b"] = [self.success_rate(base_skill, t) for t in self.cfg.tasks]
 
     def success_rate(self, skill: str, task: str, facts: bool = False):
         """SR of a skill on a task (fixed evaluation seed); the mean return goes to `self._last_return`.
@@ -342,12 +356,42 @@ class Stream:
         actor = load_policy(skill, task, self.backbone, self.cfg.device)
         r = run_episodes(actor.merged_net().to(self.cfg.device), task, self.cfg.eval_episodes, self.cfg.device,
                          self.cfg.eval_seed, facts=facts, envs=self._eval_envs)
-        built = f", env built in {self._eval_envs.build_s:.1f} s" if self._eval_envs.build_s else ""
-        self.log(f"[eval] {task} with {self._rel(skill)}: SR {r['sr']:.3f} ({time.perf_counter() - t0:.1f} s{built})")
+        self._remember(key, skill, task, r, time.perf_counter() - t0, self._eval_envs.build_s)
+        return r if facts else r["sr"]
+
+    def _remember(self, key: str, skill: str, task: str, r: dict, seconds: float, build_s: float) -> None:
+        built = f", env built in {build_s:.1f} s" if build_s else ""
+        self.log(f"[eval] {task} with {self._rel(skill)}: SR {r['sr']:.3f} ({seconds:.1f} s{built})")
         self._last_return = r["mean_return"]
         self._evals[key] = {"sr": r["sr"], "mean_return": r["mean_return"], "skill": self._rel(skill), "task": task}
         write_json(self._evals_path, self._evals)
-        return r if facts else r["sr"]
+
+    def evaluate_many(self, pairs) -> None:
+        """Memoise the SR of every (skill file, task) pair not memoised yet, `eval_workers` at a time (`EvalPool`);
+        `success_rate` then reads them. Each result is written as it arrives (a killed run keeps it)."""
+        todo = {}
+        for skill, task in pairs:
+            todo.setdefault(self._eval_key(skill, task), (skill, task))
+        todo = {k: v for k, v in todo.items() if k not in self._evals}
+        if self.cfg.eval_workers <= 1 or len(todo) <= 1:
+            for skill, task in todo.values():
+                self.success_rate(skill, task)
+            return
+        from concurrent.futures import as_completed
+
+        from .eval_pool import EvalPool
+
+        if self._pool is None:
+            self._pool = EvalPool(self.cfg.eval_workers, self.cfg.device, self.cfg.tasks)
+        t0 = time.perf_counter()
+        futures = {self._pool.submit(skill, task, self.backbone, self.cfg.eval_episodes, self.cfg.eval_seed): k
+                   for k, (skill, task) in todo.items()}
+        for f in as_completed(futures):
+            r = f.result()
+            skill, task = todo[futures[f]]
+            self._remember(futures[f], skill, task, r, r["seconds"], r["build_s"])
+        self.log(f"[eval] {len(todo)} evaluations in {min(len(todo), self.cfg.eval_workers)} worker processes: "
+                 f"{time.perf_counter() - t0:.1f} s")
 
     def _eval_key(self, skill: str, task: str) -> str:
         return (f"{_content_digest(skill, SKILL_FORMAT)}|{_content_digest(self.backbone, BACKBONE_FORMAT)}|{task}|"
@@ -435,27 +479,38 @@ class Stream:
         self.state.setdefault("entry_of_task", {})[task] = result.entry_id
 
     def _evaluate_row(self, i: int, own_sr: float) -> None:
-        """Row i of R (the method's routing) and of the task-aware matrix (each trained task's own skill)."""
+        """Row i of R (the method's routing) and of the task-aware matrix (each trained task's own skill). The row's
+        evaluations are planned first and run together (`evaluate_many`), then read from the memo."""
         rng = random.Random(self.cfg.seed * 1000 + i)
-        row, row_task, ret_task = [], [], []
+        plan = []  # per task: (skill of the task-aware entry or None, skill the method routes to or None: the same)
         for j, t in enumerate(self.cfg.tasks):
             own = self.skill_of(t)
             if self.routing == "shared":
-                sr = own_sr if j == i else self.success_rate(self.skill_of(self.cfg.tasks[i]), t)
-                row.append(sr)
-                row_task.append(sr)
+                plan.append((None if j == i else self.skill_of(self.cfg.tasks[i]), None))
                 continue
-            task_sr = (own_sr if j == i else self.success_rate(own, t)) if own else self.state["b"][j]
+            task_skill = own if own and j != i else None
+            routed = None
+            if self.routing != "task":
+                entries = self.library.entries()
+                entry = rng.choice(entries) if self.routing == "random" else self.library.retrieve(self.query(t))[0]
+                same = own is not None and entry.id == self.state["entry_of_task"].get(t)
+                if not (same and entry.metadata.get("task_id") == t):
+                    routed = str(self.routing_file(entry))
+            plan.append((task_skill, routed))
+        self.evaluate_many([(s, t) for t, p in zip(self.cfg.tasks, plan) for s in p if s is not None])
+        row, row_task, ret_task = [], [], []
+        for j, (t, (task_skill, routed)) in enumerate(zip(self.cfg.tasks, plan)):
+            own = self.skill_of(t)
+            if task_skill is not None:
+                task_sr, task_ret = self.success_rate(task_skill, t), self._last_return
+            elif j == i:
+                task_sr, task_ret = own_sr, self._own_return
+            else:  # not trained yet: the backbone's zero-shot policy (task-aware routing)
+                task_sr, task_ret = self.state["b"][j], None
             row_task.append(task_sr)
-            ret_task.append((self._own_return if j == i else self._last_return) if own else None)
-            if self.routing == "task":
-                row.append(task_sr)
-                continue
-            entries = self.library.entries()
-            entry = rng.choice(entries) if self.routing == "random" else self.library.retrieve(self.query(t))[0]
-            path = self.routing_file(entry)
-            same = own is not None and entry.id == self.state["entry_of_task"].get(t)
-            row.append(task_sr if same and entry.metadata.get("task_id") == t else self.success_rate(str(path), t))
+            if self.routing != "shared":
+                ret_task.append(task_ret if own else None)
+            row.append(task_sr if routed is None else self.success_rate(routed, t))
         self.state["R"].append(row)
         self.state["R_task"].append(row_task)
         self.state.setdefault("return_task", []).append(ret_task)
@@ -492,6 +547,7 @@ class Stream:
                 skill, optimizer = str(run / "skill.safetensors"), str(latest_checkpoint(run))
             spent, r = spent + n, r + 1
         self.state["skills"]["joint"] = self._rel(skill)
+        self.evaluate_many([(skill, t) for t in self.cfg.tasks])
         row = [self.success_rate(skill, t) for t in self.cfg.tasks]
         self.state["R"], self.state["R_task"] = [row], [row]
 

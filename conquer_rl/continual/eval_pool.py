@@ -1,0 +1,76 @@
+"""A stream's evaluations in worker processes: the entries of one row of R (and the zero-shot row b) are independent
+simulations, each of them bound by one CPU core on a GPU (eager torch ops and kernel launches for 128 small worlds,
+`run_episodes`), so W processes on one GPU run W of them at once.
+
+Each task has one worker (task j of the stream goes to worker j % W), which builds that task's evaluation env once
+and reseeds it for every later evaluation (`EvalEnvs`), as the stream's own process does. An evaluation is a
+deterministic function of its files, task, seed and episode count whatever process runs it
+(`tests/test_stream.py` checks pool results against the serial ones, bit for bit on CPU).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import threading
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+
+_ENVS = None
+"""The worker's `EvalEnvs` (one per worker process)."""
+
+
+def _worker_init(device: str, parent: int) -> None:
+    """One torch thread per worker (W workers share the machine's cores), Warp's messages quiet, and an exit as soon
+    as the stream's process is gone (a `timeout`-killed stream must not leave workers holding its output pipe)."""
+    import torch
+
+    from ..train import EvalEnvs
+
+    global _ENVS
+    torch.set_num_threads(1)
+    if not os.environ.get("CONQUER_VERBOSE"):
+        from conquer_sim import quiet_warp
+
+        quiet_warp()
+    _ENVS = EvalEnvs(device)
+
+    def watch_parent():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch_parent, daemon=True).start()
+
+
+def _evaluate(skill: str, task: str, backbone: str, episodes: int, device: str, seed: int) -> dict:
+    """SR and mean return of one evaluation, its seconds and the seconds its env build took (0: reused)."""
+    from ..train import load_policy, run_episodes
+
+    t0 = time.perf_counter()
+    actor = load_policy(skill, task, backbone, device)
+    r = run_episodes(actor.merged_net().to(device), task, episodes, device, seed, envs=_ENVS)
+    return {"sr": r["sr"], "mean_return": r["mean_return"], "seconds": time.perf_counter() - t0,
+            "build_s": _ENVS.build_s}
+
+
+class EvalPool:
+    """`workers` single-process executors (spawned: CUDA cannot be forked), started at the first `submit`."""
+
+    def __init__(self, workers: int, device: str, tasks):
+        self.workers, self.device = workers, device
+        self._slot = {t: j % workers for j, t in enumerate(dict.fromkeys(tasks))}
+        self._executors: dict[int, ProcessPoolExecutor] = {}
+
+    def submit(self, skill: str, task: str, backbone: str, episodes: int, seed: int) -> Future:
+        slot = self._slot.setdefault(task, len(self._slot) % self.workers)
+        if slot not in self._executors:
+            self._executors[slot] = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                        initializer=_worker_init,
+                                                        initargs=(self.device, os.getpid()))
+        return self._executors[slot].submit(_evaluate, skill, task, backbone, episodes, self.device, seed)
+
+    def close(self) -> None:
+        for ex in self._executors.values():
+            ex.shutdown(wait=True, cancel_futures=True)
+        self._executors.clear()
