@@ -216,9 +216,9 @@ def test_a_moved_stream_reads_its_files_and_memo(uninterrupted, tmp_path, monkey
 
 
 def test_worker_processes_evaluate_as_the_stream_process_does(uninterrupted, tmp_path):
-    """`eval_workers`: the run's evaluations redone in 2 worker processes (a task's evaluations in one worker,
-    whose env is reused) give the serial run's SR and mean return bit for bit; the worker count is speed only, so the
-    run reopens under another."""
+    """`eval_workers`: the run's evaluations redone in 2 worker processes (a task's evaluations in one worker, in
+    the env it built ahead, then reseeded) give the serial run's SR and mean return bit for bit; the worker count is
+    speed only, so the run reopens under another."""
     import shutil
 
     run = tmp_path / "pooled"
@@ -229,6 +229,7 @@ def test_worker_processes_evaluate_as_the_stream_process_does(uninterrupted, tmp
     cfg.eval_workers = 2
     s = Stream(cfg, run)
     try:
+        s._open_pool().prepare(cfg.eval_episodes, cfg.eval_seed)
         s.evaluate_many([(str(run / v["skill"]), v["task"]) for v in serial.values()])
     finally:
         s._pool.close()

@@ -43,6 +43,14 @@ def _worker_init(device: str, parent: int) -> None:
     threading.Thread(target=watch_parent, daemon=True).start()
 
 
+def _build(tasks, episodes: int, seed: int) -> float:
+    """Build the worker's evaluation envs ahead of its first evaluation (reseeded then, as any reused env); seconds."""
+    t0 = time.perf_counter()
+    for task in tasks:
+        _ENVS.start(task, episodes, seed)
+    return time.perf_counter() - t0
+
+
 def _evaluate(skill: str, task: str, backbone: str, episodes: int, device: str, seed: int) -> dict:
     """SR and mean return of one evaluation, its seconds and the seconds its env build took (0: reused)."""
     from ..train import load_policy, run_episodes
@@ -55,20 +63,34 @@ def _evaluate(skill: str, task: str, backbone: str, episodes: int, device: str, 
 
 
 class EvalPool:
-    """`workers` single-process executors (spawned: CUDA cannot be forked), started at the first `submit`."""
+    """`workers` single-process executors (spawned: CUDA cannot be forked), each started at its first job."""
 
     def __init__(self, workers: int, device: str, tasks):
         self.workers, self.device = workers, device
         self._slot = {t: j % workers for j, t in enumerate(dict.fromkeys(tasks))}
         self._executors: dict[int, ProcessPoolExecutor] = {}
+        self._builds: list[Future] = []
 
-    def submit(self, skill: str, task: str, backbone: str, episodes: int, seed: int) -> Future:
+    def _executor(self, task: str) -> ProcessPoolExecutor:
         slot = self._slot.setdefault(task, len(self._slot) % self.workers)
         if slot not in self._executors:
             self._executors[slot] = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
                                                         initializer=_worker_init,
                                                         initargs=(self.device, os.getpid()))
-        return self._executors[slot].submit(_evaluate, skill, task, backbone, episodes, self.device, seed)
+        return self._executors[slot]
+
+    def prepare(self, episodes: int, seed: int) -> None:
+        """Start every worker and build its tasks' envs now, in the background (on a GPU while the stream's process
+        trains: the imports, scene builds, solver initialisations, graph captures and any first-use kernel compiles
+        of a row's evaluations then overlap training instead of following it)."""
+        for task in list(self._slot):
+            self._builds.append(self._executor(task).submit(_build, [task], episodes, seed))
+
+    def submit(self, skill: str, task: str, backbone: str, episodes: int, seed: int) -> Future:
+        for f in self._builds:  # a failed build raises here, not as a puzzling evaluation error later
+            if f.done():
+                f.result()
+        return self._executor(task).submit(_evaluate, skill, task, backbone, episodes, self.device, seed)
 
     def close(self) -> None:
         for ex in self._executors.values():

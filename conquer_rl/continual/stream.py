@@ -296,6 +296,8 @@ class Stream:
         t0 = self._wall_mark = time.perf_counter()
         joint = self.cfg.method == "multitask"
         stages = ["base"] + (["joint"] if joint else [f"{i:02d}-{t}" for i, t in enumerate(self.cfg.tasks)])
+        if self.cfg.eval_workers > 1 and any(s not in self.state["done"] for s in stages):
+            self._open_pool().prepare(self.cfg.eval_episodes, self.cfg.eval_seed)
         try:
             self._run_stages(stages, t0)
         finally:
@@ -366,6 +368,13 @@ class Stream:
         self._evals[key] = {"sr": r["sr"], "mean_return": r["mean_return"], "skill": self._rel(skill), "task": task}
         write_json(self._evals_path, self._evals)
 
+    def _open_pool(self):
+        from .eval_pool import EvalPool
+
+        if self._pool is None:
+            self._pool = EvalPool(self.cfg.eval_workers, self.cfg.device, self.cfg.tasks)
+        return self._pool
+
     def evaluate_many(self, pairs) -> None:
         """Memoise the SR of every (skill file, task) pair not memoised yet, `eval_workers` at a time (`EvalPool`);
         `success_rate` then reads them. Each result is written as it arrives (a killed run keeps it)."""
@@ -379,12 +388,8 @@ class Stream:
             return
         from concurrent.futures import as_completed
 
-        from .eval_pool import EvalPool
-
-        if self._pool is None:
-            self._pool = EvalPool(self.cfg.eval_workers, self.cfg.device, self.cfg.tasks)
         t0 = time.perf_counter()
-        futures = {self._pool.submit(skill, task, self.backbone, self.cfg.eval_episodes, self.cfg.eval_seed): k
+        futures = {self._open_pool().submit(skill, task, self.backbone, self.cfg.eval_episodes, self.cfg.eval_seed): k
                    for k, (skill, task) in todo.items()}
         for f in as_completed(futures):
             r = f.result()
