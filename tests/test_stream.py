@@ -239,6 +239,24 @@ def test_worker_processes_evaluate_as_the_stream_process_does(uninterrupted, tmp
         assert (pooled[k]["sr"], pooled[k]["mean_return"]) == (v["sr"], v["mean_return"]), v
 
 
+def test_a_stream_stopped_mid_build_does_not_wait_for_its_workers():
+    """A stream ending on an error or SIGTERM stops its eval workers at once; a normal end waits for their jobs
+    (here: start-up and two env builds, several seconds)."""
+    from conquer_rl.continual.eval_pool import EvalPool
+
+    pool = EvalPool(1, "cpu", TASKS)
+    pool.prepare(4, 0)
+    time.sleep(2)  # the worker is starting
+    t0 = time.perf_counter()
+    pool.close(finish=False)
+    assert time.perf_counter() - t0 < 2.0
+    pool.prepare(4, 0)
+    time.sleep(2)
+    t0 = time.perf_counter()
+    pool.close()
+    assert time.perf_counter() - t0 > 2.0
+
+
 def test_base_stage_warm_starts_from_a_backbone(uninterrupted, tmp_path, monkeypatch):
     """`base_init`: theta starts from the given backbone (another seed's fresh theta would be far from it)."""
     import dataclasses

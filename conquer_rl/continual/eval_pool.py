@@ -92,7 +92,13 @@ class EvalPool:
                 f.result()
         return self._executor(task).submit(_evaluate, skill, task, backbone, episodes, self.device, seed)
 
-    def close(self) -> None:
+    def close(self, finish: bool = True) -> None:
+        """Stop the workers: after their jobs in flight (`finish`), or at once (a stream ending on an error or a
+        SIGTERM must not wait for an env build; the executor offers no public way to stop its processes)."""
         for ex in self._executors.values():
+            if not finish:
+                for proc in list((ex._processes or {}).values()):
+                    proc.terminate()
             ex.shutdown(wait=True, cancel_futures=True)
         self._executors.clear()
+        self._builds.clear()

@@ -300,9 +300,12 @@ class Stream:
             self._open_pool().prepare(self.cfg.eval_episodes, self.cfg.eval_seed)
         try:
             self._run_stages(stages, t0)
-        finally:
+        except BaseException:
             if self._pool is not None:
-                self._pool.close()
+                self._pool.close(finish=False)
+            raise
+        if self._pool is not None:
+            self._pool.close()
         return self.write_summary()
 
     def _run_stages(self, stages: list[str], t0: float) -> None:
