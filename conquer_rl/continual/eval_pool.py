@@ -43,11 +43,11 @@ def _worker_init(device: str, parent: int) -> None:
     threading.Thread(target=watch_parent, daemon=True).start()
 
 
-def _build(tasks, episodes: int, seed: int) -> float:
-    """Build the worker's evaluation envs ahead of its first evaluation (reseeded then, as any reused env); seconds."""
+def _build(task: str, episodes: int, seed: int) -> float:
+    """Build the worker's evaluation env of `task` ahead of its first evaluation (reseeded then, as any reused env);
+    seconds."""
     t0 = time.perf_counter()
-    for task in tasks:
-        _ENVS.start(task, episodes, seed)
+    _ENVS.start(task, episodes, seed)
     return time.perf_counter() - t0
 
 
@@ -84,7 +84,7 @@ class EvalPool:
         trains: the imports, scene builds, solver initialisations, graph captures and any first-use kernel compiles
         of a row's evaluations then overlap training instead of following it)."""
         for task in list(self._slot):
-            self._builds.append(self._executor(task).submit(_build, [task], episodes, seed))
+            self._builds.append(self._executor(task).submit(_build, task, episodes, seed))
 
     def submit(self, skill: str, task: str, backbone: str, episodes: int, seed: int) -> Future:
         for f in self._builds:  # a failed build raises here, not as a puzzling evaluation error later
