@@ -551,9 +551,10 @@ def load_policy(skill: str, task: str, backbone: str | None = None, device: str 
 
 
 def evaluate_skill(skill: str, task: str, episodes: int = 128, device: str = "cpu", seed: int = 10_000,
-                   backbone: str | None = None) -> dict:
+                   backbone: str | None = None, facts: bool = False, envs: EvalEnvs | None = None) -> dict:
+    """`run_episodes` of a skill file's deterministic policy (backbone + skill merged)."""
     actor = load_policy(skill, task, backbone, device)
-    return run_episodes(actor.merged_net().to(device), task, episodes, device, seed)
+    return run_episodes(actor.merged_net().to(device), task, episodes, device, seed, facts=facts, envs=envs)
 
 
 def export_skill(skill: str, task: str, out_dir, backbone: str | None = None) -> dict:

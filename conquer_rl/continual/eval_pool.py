@@ -53,11 +53,10 @@ def _build(task: str, episodes: int, seed: int) -> float:
 
 def _evaluate(skill: str, task: str, backbone: str, episodes: int, device: str, seed: int) -> dict:
     """SR and mean return of one evaluation, its seconds and the seconds its env build took (0: reused)."""
-    from ..train import load_policy, run_episodes
+    from ..train import evaluate_skill
 
     t0 = time.perf_counter()
-    actor = load_policy(skill, task, backbone, device)
-    r = run_episodes(actor.merged_net().to(device), task, episodes, device, seed, envs=_ENVS)
+    r = evaluate_skill(skill, task, episodes, device, seed, backbone, envs=_ENVS)
     return {"sr": r["sr"], "mean_return": r["mean_return"], "seconds": time.perf_counter() - t0,
             "build_s": _ENVS.build_s}
 

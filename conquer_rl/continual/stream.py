@@ -26,8 +26,7 @@ import numpy as np
 
 from ..mappo import MappoConfig, comparable_mappo
 from ..skills import BACKBONE_FORMAT, SKILL_FORMAT, read_artifact, write_skill_file
-from ..train import (BASE_MIX, EvalEnvs, TrainConfig, card_name, latest_checkpoint, load_policy, run_episodes, train,
-                     write_json)
+from ..train import BASE_MIX, EvalEnvs, TrainConfig, card_name, evaluate_skill, latest_checkpoint, train, write_json
 from . import metrics
 
 STREAMS = {
@@ -358,9 +357,8 @@ class Stream:
             self._last_return = hit["mean_return"]
             return hit["sr"]
         t0 = time.perf_counter()
-        actor = load_policy(skill, task, self.backbone, self.cfg.device)
-        r = run_episodes(actor.merged_net().to(self.cfg.device), task, self.cfg.eval_episodes, self.cfg.device,
-                         self.cfg.eval_seed, facts=facts, envs=self._eval_envs)
+        r = evaluate_skill(skill, task, self.cfg.eval_episodes, self.cfg.device, self.cfg.eval_seed, self.backbone,
+                           facts=facts, envs=self._eval_envs)
         self._remember(key, skill, task, r, time.perf_counter() - t0, self._eval_envs.build_s)
         return r if facts else r["sr"]
 
