@@ -9,15 +9,18 @@
 # every staging call (q1..qN, benchmarks/device_parts.sh, which also carries an earlier machine's kernel cache from
 # .device-wheels/kc) before this one. KCACHE=save saves this machine's kernel cache after the stream (parts
 # $OUT/kcache.*: put them in .device-wheels/kc and rerun device_parts.sh).
+# RUNS=/tmp/gw/runs keeps the stream directory on the device machine between calls (while it stays warm, i.e. calls
+# back to back): a later call continues from there instead of the repository's copy, so the work can be cut into
+# short calls (LIMIT=150) that each return an archive, and a machine taken back mid-call loses only that call.
 # What comes back is what the committed results need: rsl-rl's per-term console lines are left out of stream.log
 # (TensorBoard has them) and only the unfinished stage keeps a checkpoint (a finished stage's skill is its output).
 set -euo pipefail
 NAME=$1; shift
 python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || python3 -m pip install -q --no-deps -e .
-RUN="$OUT/$NAME"
-mkdir -p "$RUN"
+RUN="${RUNS:-$OUT}/$NAME"
 LIMIT=${LIMIT:-480}
-[ -d "results/gpu/$NAME" ] && cp -r "results/gpu/$NAME/." "$RUN/"
+if [ -d "$RUN" ] && [ -n "${RUNS:-}" ]; then echo "continuing $RUN (kept on this machine by an earlier call)"
+else mkdir -p "$RUN"; [ -d "results/gpu/$NAME" ] && cp -r "results/gpu/$NAME/." "$RUN/"; fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 timeout "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
   | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model\|^\s*Episode_Reward/" >> "$RUN/stream.log" || true
@@ -39,5 +42,6 @@ for p in run.glob("stages/*/init_skill.safetensors"):
         p.unlink()
 shutil.rmtree(run / "stages" / "routing", ignore_errors=True)
 PY
-tar cf "$OUT/$NAME.tar" -C "$OUT" "$NAME" && rm -rf "$RUN"
+tar cf "$OUT/$NAME.tar" -C "$(dirname "$RUN")" "$NAME"
+[ -n "${RUNS:-}" ] || rm -rf "$RUN"
 if [ "${KCACHE:-}" = save ]; then bash benchmarks/device_cache.sh save; fi
