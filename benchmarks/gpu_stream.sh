@@ -2,7 +2,8 @@
 # Resumable GPU call of `conquer stream` for the device tool (like gpu_train.sh): the stream directory lives in the
 # repository under results/gpu/<NAME>; the call copies it under $OUT, continues the stream (an interrupted stage
 # resumes from its last checkpoint), stops itself after LIMIT seconds and returns one archive (the SIGTERM of
-# `timeout` ends a training stage after the iteration in flight, checkpointed: no finished iteration is lost).
+# `timeout` ends a training stage after the iteration in flight, checkpointed: no finished iteration is lost; a
+# process still running 45 s later is killed, so the archive is always written inside the call).
 # Commit the extracted archive to results/gpu/<NAME> and call again until the stream is finished.
 #   LIMIT=480 bash benchmarks/gpu_stream.sh NAME [conquer stream args...]
 # The GPU image has sentence-transformers but not the MiniLM weights: stage with benchmarks/device_stage.sh and make
@@ -22,7 +23,7 @@ LIMIT=${LIMIT:-480}
 if [ -d "$RUN" ] && [ -n "${RUNS:-}" ]; then echo "continuing $RUN (kept on this machine by an earlier call)"
 else mkdir -p "$RUN"; [ -d "results/gpu/$NAME" ] && cp -r "results/gpu/$NAME/." "$RUN/"; fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-timeout "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
+timeout -k 45 "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
   | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model\|^\s*Episode_Reward/" >> "$RUN/stream.log" || true
 grep -E "^\[(stream|eval|train)\]|^resuming|Error|error" "$RUN/stream.log" | tail -30 || true  # no match must not end the call before its archive is written
 # what a resumed stream needs and the results keep, no more (the device tool returns a limited size, and the results
