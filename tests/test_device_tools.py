@@ -1,5 +1,6 @@
 """The device-call tools that run here: CUDA binaries compiled on this CPU-only machine restore like a kernel cache
-saved on a device machine."""
+saved on a device machine, and a stream's device call (with a stand-in interpreter) continues and prunes as the
+next call needs."""
 
 import os
 import pathlib
@@ -36,3 +37,72 @@ def test_aot_parts_restore_like_a_device_cache(tmp_path):
     restored = list(cache.rglob("*.sm90.cubin"))
     assert [p.read_bytes() for p in restored] == [binaries[0].read_bytes()]
     assert (restored[0].parent / (restored[0].parent.name + ".meta")).is_file()
+
+
+_FAKE_PYTHON = """#!{python}
+# python3 of a device call, in miniature: pip is a no-op and `-m conquer_rl.cli stream` is a stream that checkpoints
+# two iterations per call of an unfinished stage after a finished one; any other use is the real interpreter
+import json, os, pathlib, sys
+if sys.argv[1:3] == ["-m", "pip"]:
+    sys.exit(0)
+if sys.argv[1:3] == ["-m", "conquer_rl.cli"]:
+    run = pathlib.Path(sys.argv[sys.argv.index("--out") + 1])
+    calls = run / "calls.txt"
+    n = len(calls.read_text().split()) if calls.is_file() else 0
+    calls.write_text((calls.read_text() if n else "") + f"{{n}} ")
+    for d in ("stages/00-a/train", "stages/01-b/train", "stages/routing"):
+        (run / d).mkdir(parents=True, exist_ok=True)
+    (run / "stages/00-a/train/model_9.pt").write_text("finished stage")
+    (run / "stages/00-a/init_skill.safetensors").write_text("retrieved skill")
+    (run / "stages/routing/r.safetensors").write_text("regenerated")
+    for it in (2 * n, 2 * n + 1):
+        (run / f"stages/01-b/train/model_{{it}}.pt").write_text(str(it))
+    (run / "state.json").write_text(json.dumps({{"done": ["base", "00-a"]}}))
+    print("[stream] call", n)
+    sys.exit(0)
+os.execv({python!r}, [{python!r}] + sys.argv[1:])
+"""
+
+
+def _gpu_stream_call(root, out, runs=None) -> dict:
+    """One `gpu_stream.sh` call in `root` with the stand-in python3; {archive member: text} of the archive it wrote."""
+    import tarfile
+
+    out.mkdir()
+    env = {**os.environ, "PATH": f"{root / 'stub'}:{os.environ['PATH']}", "OUT": str(out), "LIMIT": "30"}
+    env.pop("RUNS", None)
+    if runs:
+        env["RUNS"] = str(runs)
+    subprocess.run(["bash", "benchmarks/gpu_stream.sh", "s", "--stream", "x"], cwd=root, env=env, check=True,
+                   capture_output=True, text=True)
+    with tarfile.open(out / "s.tar") as tar:
+        return {m.name: tar.extractfile(m).read().decode() for m in tar.getmembers() if m.isfile()}
+
+
+def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resumes(tmp_path):
+    """`benchmarks/gpu_stream.sh`: a call starts from the repository's copy of the stream, or with RUNS from the copy
+    an earlier call left on the machine; its archive keeps the newest checkpoint of the unfinished stage only, no
+    checkpoint or retrieved-skill copy of a finished stage and no routing files."""
+    root = tmp_path / "repo"
+    (root / "benchmarks").mkdir(parents=True)
+    (root / "benchmarks" / "gpu_stream.sh").write_bytes((ROOT / "benchmarks" / "gpu_stream.sh").read_bytes())
+    (root / "results" / "gpu" / "s").mkdir(parents=True)
+    (root / "results" / "gpu" / "s" / "evals.json").write_text("{}")
+    stub = root / "stub"
+    stub.mkdir()
+    (stub / "python3").write_text(_FAKE_PYTHON.format(python=sys.executable))
+    (stub / "nvidia-smi").write_text("#!/bin/sh\necho 'NVIDIA H100 80GB HBM3, 81559 MiB'\n")
+    for f in stub.iterdir():
+        f.chmod(0o755)
+    runs = tmp_path / "runs"
+    first = _gpu_stream_call(root, tmp_path / "out1", runs)
+    assert first["s/evals.json"] == "{}" and first["s/calls.txt"] == "0 "
+    assert sorted(k for k in first if k.startswith("s/stages/")) == ["s/stages/01-b/train/model_1.pt"]
+    assert "[stream] call 0" in first["s/stream.log"]
+    (root / "results" / "gpu" / "s" / "evals.json").write_text("stale")  # a warm machine's copy wins
+    second = _gpu_stream_call(root, tmp_path / "out2", runs)
+    assert second["s/evals.json"] == "{}" and second["s/calls.txt"] == "0 1 "
+    assert sorted(k for k in second if k.startswith("s/stages/")) == ["s/stages/01-b/train/model_3.pt"]
+    cold = _gpu_stream_call(root, tmp_path / "out3")  # no RUNS: from the repository's copy, nothing left behind
+    assert cold["s/evals.json"] == "stale" and cold["s/calls.txt"] == "0 "
+    assert not (tmp_path / "out3" / "s").exists()
