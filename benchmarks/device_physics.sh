@@ -3,7 +3,7 @@
 #   bash benchmarks/device_physics.sh "<worlds>" "<robots>" "<terrains>" TAG
 # Writes $OUT/physics_TAG.json (product) and $OUT/probe_TAG.log (probe RESULT lines). The probe runs at the largest
 # world count only (PROBE_WORLDS overrides), where the goals are set, so one terrain fits one call; PROBE=0
-# skips it (a short device lease: the product's figures only).
+# skips it (a short device lease: the product's figures only). GAP=0.01 sets the contact gap (m) of both.
 set -u
 W=${1:-4096}; R=${2:-"1 2 3"}; T=${3:-flat}; TAG=${4:-run}
 export PYTHONUNBUFFERED=1
@@ -11,10 +11,10 @@ python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 ||
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu_$TAG.txt"
 PW=${PROBE_WORLDS:-$(printf '%s\n' $W | sort -n | tail -1)}
 for t in $T; do  # terrain by terrain, so a call cut off at its limit still returns whole terrains
-  python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R --terrain $t --out "$OUT/physics_$TAG.json" 2>&1 | grep -E "PROGRESS|RESULT|Error|error|exceeded|overflow" | cut -c1-600
+  python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R --terrain $t ${GAP:+--gap $GAP} --out "$OUT/physics_$TAG.json" 2>&1 | grep -E "PROGRESS|RESULT|Error|error|exceeded|overflow" | cut -c1-600
   [ "${PROBE:-1}" = 0 ] && continue
   for r in $R; do for w in $PW; do
-    (cd benchmarks/reference_probe && PROBE_R=$r PROBE_TERRAIN=$t PROBE_GAP=0.02 timeout 200 python3 gpu_probe.py mjwarp_nc_il:$w:$r:$t 2>&1 | grep -E "RESULT|FAILED" | tee -a "$OUT/probe_$TAG.log")
+    (cd benchmarks/reference_probe && PROBE_R=$r PROBE_TERRAIN=$t PROBE_GAP=${GAP:-0.02} timeout 200 python3 gpu_probe.py mjwarp_nc_il:$w:$r:$t 2>&1 | grep -E "RESULT|FAILED" | tee -a "$OUT/probe_$TAG.log")
   done; done
 done
 if [ -n "${ENV_BENCH:-}" ]; then

@@ -5,6 +5,9 @@ first runs 20 s of simulated time with NaN / overflow / base-height checks, then
 
     python benchmarks/physics_throughput.py --device cuda --worlds 1024 4096 --robots 1 2 3 --terrain flat rough \
         --out benchmarks/results/physics_h100.json
+
+`--gap` overrides the product's contact detection gap (`SolverSettings.gap`, 2 cm): on rough terrain a foot sphere
+within the gap of several height-field triangles makes a contact with each (`benchmarks/contact_gap_profile.py`).
 """
 
 import argparse
@@ -15,6 +18,7 @@ import time
 
 from conquer_sim import quiet_warp
 from conquer_sim.check import hold_pose
+from conquer_sim.scene import SolverSettings
 from conquer_sim.tasks import make_task
 
 TASK_FOR = {  # the canonical object of each team size
@@ -30,6 +34,7 @@ def main():
     p.add_argument("--terrain", nargs="+", default=["flat", "rough"])
     p.add_argument("--seconds", type=float, default=20.0, help="checked simulated time per configuration")
     p.add_argument("--timed-steps", type=int, default=500)
+    p.add_argument("--gap", type=float, default=None, help="contact detection gap (m); default the product's")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     quiet_warp()
@@ -42,8 +47,10 @@ def main():
                 shape, size, mass = TASK_FOR[r]
                 spec = make_task(r, shape, size, mass, terrain)
                 t0 = time.time()
-                rep = hold_pose(spec, n, a.seconds, a.device, timed_steps=a.timed_steps,
+                settings = SolverSettings() if a.gap is None else SolverSettings(gap=a.gap)
+                rep = hold_pose(spec, n, a.seconds, a.device, settings=settings, timed_steps=a.timed_steps,
                                 log=lambda line: print("PROGRESS", line, flush=True))
+                rep["gap"] = settings.gap
                 rep["wall_s"] = round(time.time() - t0, 1)
                 print("RESULT", json.dumps(rep), flush=True)
                 results.append(rep)

@@ -1,0 +1,65 @@
+"""Where a physics step's time goes as the contact gap changes: contacts per world, `pipeline.collide` and
+`solver.step` milliseconds per physics step (each synchronised), and the base height left after the run.
+
+    python benchmarks/contact_gap_profile.py --task 1d-cube-rough --worlds 64 --gaps 0.02 0.01 0.005 [--device cpu]
+
+Stop 17, CPU (2 cores), 64 worlds of 1d-cube-rough, 50 settling then 100 timed physics steps: 20.8 / 14.2 / 12.2
+contacts per world, collide 6.16 / 3.88 / 2.95 ms, solver 10.5 / 10.4 / 9.9 ms at gaps 2 / 1 / 0.5 cm (an
+earlier run of the same: collide 7.15 / 4.57 / 3.30 ms); the base height stayed 0.285 m in all three. A GPU comparison of the gaps is `GAP=0.01 bash benchmarks/device_physics.sh`.
+"""
+
+import argparse
+import time
+
+import torch
+import warp as wp
+
+from conquer_sim import quiet_warp
+from conquer_sim.scene import SolverSettings, build_scene
+from conquer_sim.sim import Simulator
+from conquer_sim.tasks import get_task
+
+
+def profile(task: str, worlds: int, gap: float, device: str, settle: int = 50, steps: int = 100) -> dict:
+    scene = build_scene(get_task(task), worlds, device=device, settings=SolverSettings(gap=gap))
+    sim = Simulator(scene, use_cuda_graph=False)
+    for _ in range(settle):
+        sim.step()  # control steps: the pose settles and every kernel is compiled
+    collide_s = solver_s = 0.0
+    contacts = 0
+    for _ in range(steps):
+        sim.state_0.clear_forces()
+        t0 = time.perf_counter()
+        sim.pipeline.collide(sim.state_0, sim.contacts)
+        wp.synchronize_device(sim.device)
+        t1 = time.perf_counter()
+        sim.solver.step(sim.state_0, sim.state_1, sim.control, sim.contacts, sim.physics_dt,
+                        observables=sim.observables)
+        wp.synchronize_device(sim.device)
+        collide_s, solver_s = collide_s + t1 - t0, solver_s + time.perf_counter() - t1
+        sim.state_0, sim.state_1 = sim.state_1, sim.state_0
+        contacts += int(sim.contacts.rigid_contact_count.numpy()[0])
+    base = sim.view(sim.state_0.body_q)[torch.as_tensor(scene.robot_base_ids, device=sim.view(sim.state_0.body_q).device)]
+    height = base[..., 2] - scene.height_at(base[..., :2])
+    return {"task": task, "worlds": worlds, "gap": gap, "contacts_per_world": contacts / steps / worlds,
+            "collide_ms": 1e3 * collide_s / steps, "solver_ms": 1e3 * solver_s / steps,
+            "base_height_min": float(height.min()), "base_height_max": float(height.max())}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--task", default="1d-cube-rough")
+    ap.add_argument("--worlds", type=int, default=64)
+    ap.add_argument("--gaps", type=float, nargs="+", default=[0.02, 0.01, 0.005])
+    ap.add_argument("--device", default="cpu")
+    a = ap.parse_args()
+    quiet_warp()
+    for gap in a.gaps:
+        r = profile(a.task, a.worlds, gap, a.device)
+        print(f"gap {gap} m: {r['contacts_per_world']:.1f} contacts per world, collide {r['collide_ms']:.2f} ms, "
+              f"solver {r['solver_ms']:.2f} ms per physics step; base height {r['base_height_min']:.3f}-"
+              f"{r['base_height_max']:.3f} m", flush=True)
+
+
+if __name__ == "__main__":
+    main()
