@@ -5,7 +5,9 @@
 
 Stop 17, CPU (2 cores), 64 worlds of 1d-cube-rough, 50 settling then 100 timed physics steps: 20.8 / 14.2 / 12.2
 contacts per world, collide 6.16 / 3.88 / 2.95 ms, solver 10.5 / 10.4 / 9.9 ms at gaps 2 / 1 / 0.5 cm (an
-earlier run of the same: collide 7.15 / 4.57 / 3.30 ms); the base height stayed 0.285 m in all three. A GPU comparison of the gaps is `GAP=0.01 bash benchmarks/device_physics.sh`.
+earlier run of the same: collide 7.15 / 4.57 / 3.30 ms); the base height stayed 0.285 m in all three.
+1d-cube-flat at 2 cm (`--task 1d-cube-flat --gaps 0.02`): 8.0 contacts per world. A GPU comparison of the gaps is
+`GAP=0.01 bash benchmarks/device_physics.sh 4096 1 rough TAG`.
 """
 
 import argparse
