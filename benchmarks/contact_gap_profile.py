@@ -41,7 +41,8 @@ def profile(task: str, worlds: int, gap: float, device: str, settle: int = 50, s
         collide_s, solver_s = collide_s + t1 - t0, solver_s + time.perf_counter() - t1
         sim.state_0, sim.state_1 = sim.state_1, sim.state_0
         contacts += int(sim.contacts.rigid_contact_count.numpy()[0])
-    base = sim.view(sim.state_0.body_q)[torch.as_tensor(scene.robot_base_ids, device=sim.view(sim.state_0.body_q).device)]
+    body_q = sim.view(sim.state_0.body_q)
+    base = body_q[torch.as_tensor(scene.robot_base_ids, device=body_q.device)]
     height = base[..., 2] - scene.height_at(base[..., :2])
     return {"task": task, "worlds": worlds, "gap": gap, "contacts_per_world": contacts / steps / worlds,
             "collide_ms": 1e3 * collide_s / steps, "solver_ms": 1e3 * solver_s / steps,
