@@ -4,9 +4,10 @@
     python benchmarks/contact_gap_profile.py --task 1d-cube-rough --worlds 64 --gaps 0.02 0.01 0.005 [--device cpu]
 
 Stop 17, CPU (2 cores), 64 worlds of 1d-cube-rough, 50 settling then 100 timed physics steps: 20.8 / 14.2 / 12.2
-contacts per world, collide 6.16 / 3.88 / 2.95 ms, solver 10.5 / 10.4 / 9.9 ms at gaps 2 / 1 / 0.5 cm (an
-earlier run of the same: collide 7.15 / 4.57 / 3.30 ms); the base height stayed 0.285 m in all three.
-1d-cube-flat at 2 cm (`--task 1d-cube-flat --gaps 0.02`): 8.0 contacts per world. A GPU comparison of the gaps is
+contacts per world, collide 5.67 / 3.53 / 2.75 ms, solver 9.78 / 9.73 / 9.35 ms at gaps 2 / 1 / 0.5 cm (two earlier
+runs, timing the same calls inline: collide 6.16 / 3.88 / 2.95 and 7.15 / 4.57 / 3.30 ms); the base height stayed
+0.285 m in all three. 1d-cube-flat at 2 cm (`--task 1d-cube-flat --gaps 0.02`): 8.0 contacts per world, collide
+0.64 ms, solver 7.61 ms. A GPU comparison of the gaps is
 `GAP=0.01 bash benchmarks/device_physics.sh 4096 1 rough TAG`.
 """
 
@@ -29,17 +30,14 @@ def profile(task: str, worlds: int, gap: float, device: str, settle: int = 50, s
         sim.step()  # control steps: the pose settles and every kernel is compiled
     collide_s = solver_s = 0.0
     contacts = 0
-    for _ in range(steps):
-        sim.state_0.clear_forces()
+    for _ in range(steps):  # the simulator's own physics step, its two halves timed apart
         t0 = time.perf_counter()
-        sim.pipeline.collide(sim.state_0, sim.contacts)
+        sim._collide()
         wp.synchronize_device(sim.device)
         t1 = time.perf_counter()
-        sim.solver.step(sim.state_0, sim.state_1, sim.control, sim.contacts, sim.physics_dt,
-                        observables=sim.observables)
+        sim._solve()
         wp.synchronize_device(sim.device)
         collide_s, solver_s = collide_s + t1 - t0, solver_s + time.perf_counter() - t1
-        sim.state_0, sim.state_1 = sim.state_1, sim.state_0
         contacts += int(sim.contacts.rigid_contact_count.numpy()[0])
     body_q = sim.view(sim.state_0.body_q)
     base = body_q[torch.as_tensor(scene.robot_base_ids, device=body_q.device)]

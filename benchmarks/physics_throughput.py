@@ -38,6 +38,7 @@ def main():
     p.add_argument("--out", default=None)
     a = p.parse_args()
     quiet_warp()
+    settings = SolverSettings() if a.gap is None else SolverSettings(gap=a.gap)
     results = []
     if a.out and os.path.exists(a.out):
         results = json.load(open(a.out))["results"]
@@ -47,7 +48,6 @@ def main():
                 shape, size, mass = TASK_FOR[r]
                 spec = make_task(r, shape, size, mass, terrain)
                 t0 = time.time()
-                settings = SolverSettings() if a.gap is None else SolverSettings(gap=a.gap)
                 rep = hold_pose(spec, n, a.seconds, a.device, settings=settings, timed_steps=a.timed_steps,
                                 log=lambda line: print("PROGRESS", line, flush=True))
                 rep["gap"] = settings.gap

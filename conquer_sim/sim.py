@@ -90,11 +90,20 @@ class Simulator:
 
     # ---------------------------------------------------------------------------------------------------------
     def _physics_step(self):
+        self._collide()
+        self._solve()
+
+    def _collide(self):
+        """The physics step's applied forces (cleared, or the external wrench) and contacts, from `state_0`
+        (`benchmarks/contact_gap_profile.py` times this half and `_solve` apart)."""
         if self.body_wrench is None:
             self.state_0.clear_forces()
         else:
             wp.copy(self.state_0.body_f, self.body_wrench)
         self.pipeline.collide(self.state_0, self.contacts)
+
+    def _solve(self):
+        """Advance `state_0` by one physics step with `_collide`'s contacts; OR the overflow bits; swap the states."""
         self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.physics_dt,
                          observables=self.observables)
         wp.launch(_accumulate_overflow, dim=self.num_envs, inputs=[self.observables.overflow, self.overflow_bits],
