@@ -27,6 +27,8 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     loop of that many control steps (no checks, one synchronisation) runs after the checked run and gives
     `control_steps_per_s`; otherwise it comes from the checked loop. `log` (a callable taking one line) reports each
     phase as it ends, so a run cut off mid-way (a device call's time limit) still shows where its time went.
+    The solver's iteration count (every 10th control step, last physics step) is reported as its mean over worlds and
+    as the worst world's count per quarter of the checked run: on CUDA the solver loops until every world converges.
     """
     def say(line: str) -> None:
         if log:
@@ -53,6 +55,12 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     nan_resets = torch.zeros((), dtype=torch.long, device=dev)
     overflow_steps = torch.zeros((), dtype=torch.long, device=dev)
     overflow = sim.view(sim.overflow_bits)
+    # MuJoCo-Warp's solver iterates (inside the CUDA graph's conditional loop) until the last world has converged,
+    # so a step costs the worst world's iteration count: sampled at the control step's last physics step
+    niter = sim.view(sim.solver.mjw_data.solver_niter)
+    niter_mean = torch.zeros((), device=dev)
+    niter_worst = torch.zeros(4, device=dev)  # sum of the worst world's count, per quarter of the checked run
+    quarter_samples = [0, 0, 0, 0]
 
     wrench = sim.view(sim.body_wrench) if object_force is not None else None
 
@@ -81,6 +89,10 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
             h_min = torch.minimum(h_min, h.nan_to_num(math.inf).min())
             h_max = torch.maximum(h_max, h.nan_to_num(-math.inf).max())
             h_sum += h.nan_to_num(0.0).mean()
+            quarter = min(3, 4 * k // steps)
+            niter_worst[quarter] += niter.max()
+            quarter_samples[quarter] += 1
+            niter_mean += niter.float().mean()
         if k % 50 == 0:
             sim.reset_worlds(bad)  # no host sync: an all-false mask resets nothing
     wp.synchronize_device(sim.device)
@@ -113,6 +125,9 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
         "object_bottom_end_min": round(float(lift.nan_to_num(math.inf).min()), 4),
         "object_bottom_end_max": round(float(lift.nan_to_num(-math.inf).max()), 4),
         "object_speed_end_max": round(float(sim.view(sim.state_0.body_qd)[obj_ids, :3].norm(dim=-1).nan_to_num(0).max()), 4),
+        "solver_iterations_mean": round(float(niter_mean) / samples, 3),
+        "solver_iterations_worst_world_by_quarter": [round(float(w) / max(c, 1), 3)
+                                                     for w, c in zip(niter_worst, quarter_samples)],
         "nan_resets": int(nan_resets), "overflow_world_steps": int(overflow_steps),
         "build_s": round(build_s, 3), "solver_init_s": round(init_s, 3), "first_step_s": round(first_step_s, 3),
         "checked_control_steps_per_s": round(checked_rate, 1), "timed_steps": timed_steps,
