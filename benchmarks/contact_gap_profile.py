@@ -8,10 +8,12 @@ contacts per world, collide 5.67 / 3.53 / 2.75 ms, solver 9.78 / 9.73 / 9.35 ms 
 runs, timing the same calls inline: collide 6.16 / 3.88 / 2.95 and 7.15 / 4.57 / 3.30 ms); the base height stayed
 0.285 m in all three. 1d-cube-flat at 2 cm (`--task 1d-cube-flat --gaps 0.02`): 8.0 contacts per world, collide
 0.64 ms, solver 7.61 ms. A GPU comparison of the gaps is
-`GAP=0.01 bash benchmarks/device_physics.sh 4096 1 rough TAG`.
+`GAP=0.01 bash benchmarks/device_physics.sh 4096 1 rough TAG`; on CUDA, `--kernels 25` adds the 25 kernels with the
+most GPU time per physics step (the timed steps run without a CUDA graph, so launch gaps are not in these figures).
 """
 
 import argparse
+import json
 import time
 
 import torch
@@ -23,13 +25,19 @@ from conquer_sim.sim import Simulator
 from conquer_sim.tasks import get_task
 
 
-def profile(task: str, worlds: int, gap: float, device: str, settle: int = 50, steps: int = 100) -> dict:
+def profile(task: str, worlds: int, gap: float, device: str, settle: int = 50, steps: int = 100,
+            kernels: int = 0) -> dict:
+    """`kernels` > 0 on CUDA: also the `kernels` kernels with the most GPU time (Warp's activity timing over the
+    timed steps), as (name, ms per physics step, launches per physics step)."""
     scene = build_scene(get_task(task), worlds, device=device, settings=SolverSettings(gap=gap))
     sim = Simulator(scene, use_cuda_graph=False)
     for _ in range(settle):
         sim.step()  # control steps: the pose settles and every kernel is compiled
     collide_s = solver_s = 0.0
     contacts = 0
+    timing = kernels > 0 and wp.get_device(sim.device).is_cuda
+    if timing:
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
     for _ in range(steps):  # the simulator's own physics step, its two halves timed apart
         t0 = time.perf_counter()
         sim._collide()
@@ -39,12 +47,20 @@ def profile(task: str, worlds: int, gap: float, device: str, settle: int = 50, s
         wp.synchronize_device(sim.device)
         collide_s, solver_s = collide_s + t1 - t0, solver_s + time.perf_counter() - t1
         contacts += int(sim.contacts.rigid_contact_count.numpy()[0])
+    top = []
+    if timing:
+        per_kernel = {}
+        for r in wp.timing_end():
+            ms, n = per_kernel.get(r.name, (0.0, 0))
+            per_kernel[r.name] = (ms + r.elapsed, n + 1)
+        top = sorted(((k, ms / steps, n / steps) for k, (ms, n) in per_kernel.items()), key=lambda x: -x[1])
+        top = [("all kernels", sum(t[1] for t in top), sum(t[2] for t in top))] + top[:kernels]
     body_q = sim.view(sim.state_0.body_q)
     base = body_q[torch.as_tensor(scene.robot_base_ids, device=body_q.device)]
     height = base[..., 2] - scene.height_at(base[..., :2])
     return {"task": task, "worlds": worlds, "gap": gap, "contacts_per_world": contacts / steps / worlds,
             "collide_ms": 1e3 * collide_s / steps, "solver_ms": 1e3 * solver_s / steps,
-            "base_height_min": float(height.min()), "base_height_max": float(height.max())}
+            "base_height_min": float(height.min()), "base_height_max": float(height.max()), "kernels": top}
 
 
 def main():
@@ -53,13 +69,23 @@ def main():
     ap.add_argument("--worlds", type=int, default=64)
     ap.add_argument("--gaps", type=float, nargs="+", default=[0.02, 0.01, 0.005])
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--kernels", type=int, default=0, help="CUDA: print the N kernels with the most GPU time")
+    ap.add_argument("--out", default=None, help="JSON file of the results")
     a = ap.parse_args()
     quiet_warp()
+    results = []
     for gap in a.gaps:
-        r = profile(a.task, a.worlds, gap, a.device)
+        r = profile(a.task, a.worlds, gap, a.device, kernels=a.kernels)
+        results.append(r)
         print(f"gap {gap} m: {r['contacts_per_world']:.1f} contacts per world, collide {r['collide_ms']:.2f} ms, "
               f"solver {r['solver_ms']:.2f} ms per physics step; base height {r['base_height_min']:.3f}-"
               f"{r['base_height_max']:.3f} m", flush=True)
+        for name, ms, launches in r["kernels"]:
+            print(f"  {ms:8.3f} ms {launches:6.1f} launches  {name}", flush=True)
+        if a.out:
+            name = wp.get_device(a.device).name
+            json.dump({"benchmark": "contact_gap_profile", "device_name": name, "results": results},
+                      open(a.out, "w"), indent=1)
 
 
 if __name__ == "__main__":

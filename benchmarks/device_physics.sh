@@ -4,11 +4,17 @@
 # Writes $OUT/physics_TAG.json (product) and $OUT/probe_TAG.log (probe RESULT lines). The probe runs at the largest
 # world count only (PROBE_WORLDS overrides), where the goals are set, so one terrain fits one call; PROBE=0
 # skips it (a short device lease: the product's figures only). GAP=0.01 sets the contact gap (m) of both.
+# KERNELS=TASK (a canonical id, e.g. 1d-cube-rough) first profiles that task's physics step kernel by kernel at the
+# largest world count ($OUT/kernels_TAG.json, benchmarks/contact_gap_profile.py --kernels 25).
 set -u
 W=${1:-4096}; R=${2:-"1 2 3"}; T=${3:-flat}; TAG=${4:-run}
 export PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || echo "editable install failed"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu_$TAG.txt"
+if [ -n "${KERNELS:-}" ]; then
+  python3 benchmarks/contact_gap_profile.py --device cuda --task "$KERNELS" --worlds $(printf '%s\n' $W | sort -n | tail -1) \
+    --gaps ${GAP:-0.02} --kernels 25 --out "$OUT/kernels_$TAG.json" 2>&1 | grep -v -i "warn\|^Module" | cut -c1-300
+fi
 PW=${PROBE_WORLDS:-$(printf '%s\n' $W | sort -n | tail -1)}
 for t in $T; do  # terrain by terrain, so a call cut off at its limit still returns whole terrains
   python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R --terrain $t ${GAP:+--gap $GAP} --out "$OUT/physics_$TAG.json" 2>&1 | grep -E "PROGRESS|RESULT|Error|error|exceeded|overflow" | cut -c1-600
