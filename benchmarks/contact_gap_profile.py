@@ -1,14 +1,15 @@
 """Where a physics step's time goes as the contact gap changes: contacts per world, `pipeline.collide` and
 `solver.step` milliseconds per physics step (each synchronised), and the base height left after the run.
 
-    python benchmarks/contact_gap_profile.py --task 1d-cube-rough --worlds 64 --gaps 0.02 0.01 0.005 [--device cpu]
+    python benchmarks/contact_gap_profile.py --task 1d-cube-rough --worlds 64 --gaps 0.04 0.02 0.01 [--device cpu]
 
-Stop 17, CPU (2 cores), 64 worlds of 1d-cube-rough, 50 settling then 100 timed physics steps: 20.8 / 14.2 / 12.2
-contacts per world, collide 5.67 / 3.53 / 2.75 ms, solver 9.78 / 9.73 / 9.35 ms at gaps 2 / 1 / 0.5 cm (two earlier
-runs, timing the same calls inline: collide 6.16 / 3.88 / 2.95 and 7.15 / 4.57 / 3.30 ms); the base height stayed
-0.285 m in all three. 1d-cube-flat at 2 cm (`--task 1d-cube-flat --gaps 0.02`): 8.0 contacts per world, collide
-0.64 ms, solver 7.61 ms. A GPU comparison of the gaps is
-`GAP=0.01 bash benchmarks/device_physics.sh 4096 1 rough TAG`; on CUDA, `--kernels 25` adds the 25 kernels with the
+A gap is a shape pair's (`SolverSettings.gap`, each shape gets half). Stop 18, CPU (2 cores), 64 worlds of
+1d-cube-rough, 50 settling then 100 timed physics steps: 20.8 / 14.2 / 12.2 contacts per world, collide
+5.63 / 3.56 / 3.04 ms, solver 9.49 / 9.83 / 10.14 ms at pair gaps 4 / 2 / 1 cm, base height 0.285 m in all three.
+Stop 17 measured the same at what it took for 2 / 1 / 0.5 cm gaps, the gap then given whole to every shape (collide
+5.67 / 3.53 / 2.75 ms): the product's pair gap was 4 cm until stop 18 made it the documented 2 cm. 1d-cube-flat
+(stop 17, a 4 cm pair gap): 8.0 contacts per world, collide 0.64 ms, solver 7.61 ms. A GPU comparison of the gaps is
+`GAP=0.04 bash benchmarks/device_physics.sh 4096 1 rough TAG`; on CUDA, `--kernels 25` adds the 25 kernels with the
 most GPU time per physics step (the timed steps run without a CUDA graph, so launch gaps are not in these figures).
 """
 
@@ -67,7 +68,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--task", default="1d-cube-rough")
     ap.add_argument("--worlds", type=int, default=64)
-    ap.add_argument("--gaps", type=float, nargs="+", default=[0.02, 0.01, 0.005])
+    ap.add_argument("--gaps", type=float, nargs="+", default=[0.04, 0.02, 0.01])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--kernels", type=int, default=0, help="CUDA: print the N kernels with the most GPU time")
     ap.add_argument("--out", default=None, help="JSON file of the results")

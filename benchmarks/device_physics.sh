@@ -3,7 +3,8 @@
 #   bash benchmarks/device_physics.sh "<worlds>" "<robots>" "<terrains>" TAG
 # Writes $OUT/physics_TAG.json (product) and $OUT/probe_TAG.log (probe RESULT lines). The probe runs at the largest
 # world count only (PROBE_WORLDS overrides), where the goals are set, so one terrain fits one call; PROBE=0
-# skips it (a short device lease: the product's figures only). GAP=0.01 sets the contact gap (m) of both.
+# skips it (a short device lease: the product's figures only). GAP=0.04 sets the pair contact gap (m) of both (the
+# probe gives each of its robot and object shapes half, as the product does).
 # KERNELS=TASK (a canonical id, e.g. 1d-cube-rough) first profiles that task's physics step kernel by kernel at the
 # largest world count ($OUT/kernels_TAG.json, benchmarks/contact_gap_profile.py --kernels 25).
 set -u
@@ -20,7 +21,7 @@ for t in $T; do  # terrain by terrain, so a call cut off at its limit still retu
   python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R --terrain $t ${GAP:+--gap $GAP} --out "$OUT/physics_$TAG.json" 2>&1 | grep -E "PROGRESS|RESULT|Error|error|exceeded|overflow" | cut -c1-600
   [ "${PROBE:-1}" = 0 ] && continue
   for r in $R; do for w in $PW; do
-    (cd benchmarks/reference_probe && PROBE_R=$r PROBE_TERRAIN=$t PROBE_GAP=${GAP:-0.02} timeout 200 python3 gpu_probe.py mjwarp_nc_il:$w:$r:$t 2>&1 | grep -E "RESULT|FAILED" | tee -a "$OUT/probe_$TAG.log")
+    (cd benchmarks/reference_probe && PROBE_R=$r PROBE_TERRAIN=$t PROBE_GAP=$(python3 -c "print(${GAP:-0.02} / 2)") timeout 200 python3 gpu_probe.py mjwarp_nc_il:$w:$r:$t 2>&1 | grep -E "RESULT|FAILED" | tee -a "$OUT/probe_$TAG.log")
   done; done
 done
 if [ -n "${ENV_BENCH:-}" ]; then

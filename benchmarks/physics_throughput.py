@@ -6,8 +6,9 @@ first runs 20 s of simulated time with NaN / overflow / base-height checks, then
     python benchmarks/physics_throughput.py --device cuda --worlds 1024 4096 --robots 1 2 3 --terrain flat rough \
         --out benchmarks/results/physics_h100.json
 
-`--gap` overrides the product's contact detection gap (`SolverSettings.gap`, 2 cm): on rough terrain a foot sphere
-within the gap of several height-field triangles makes a contact with each (`benchmarks/contact_gap_profile.py`).
+`--gap` overrides the product's contact detection gap of a shape pair (`SolverSettings.gap`, 2 cm; 4 cm until stop
+18): on rough terrain a foot sphere within the gap of several height-field triangles makes a contact with each
+(`benchmarks/contact_gap_profile.py`).
 """
 
 import argparse
@@ -34,7 +35,7 @@ def main():
     p.add_argument("--terrain", nargs="+", default=["flat", "rough"])
     p.add_argument("--seconds", type=float, default=20.0, help="checked simulated time per configuration")
     p.add_argument("--timed-steps", type=int, default=500)
-    p.add_argument("--gap", type=float, default=None, help="contact detection gap (m); default the product's")
+    p.add_argument("--gap", type=float, default=None, help="contact detection gap (m) of a shape pair; default the product's")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     quiet_warp()

@@ -27,8 +27,9 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     loop of that many control steps (no checks, one synchronisation) runs after the checked run and gives
     `control_steps_per_s`; otherwise it comes from the checked loop. `log` (a callable taking one line) reports each
     phase as it ends, so a run cut off mid-way (a device call's time limit) still shows where its time went.
-    The solver's iteration count (every 10th control step, last physics step) is reported as its mean over worlds and
-    as the worst world's count per quarter of the checked run: on CUDA the solver loops until every world converges.
+    Every 10th control step samples its last physics step: contacts per world, and the solver's iteration count (its
+    mean over worlds and the worst world's count per quarter of the checked run: on CUDA the solver loops until every
+    world has converged).
     """
     def say(line: str) -> None:
         if log:
@@ -61,6 +62,8 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     niter_mean = torch.zeros((), device=dev)
     niter_worst = torch.zeros(4, device=dev)  # sum of the worst world's count, per quarter of the checked run
     quarter_samples = [0, 0, 0, 0]
+    contact_count = sim.view(sim.contacts.rigid_contact_count)  # (1,) all worlds' contacts of the last physics step
+    contacts = torch.zeros((), dtype=torch.long, device=dev)
 
     wrench = sim.view(sim.body_wrench) if object_force is not None else None
 
@@ -93,6 +96,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
             niter_worst[quarter] += niter.max()
             quarter_samples[quarter] += 1
             niter_mean += niter.float().mean()
+            contacts += contact_count[0]
         if k % 50 == 0:
             sim.reset_worlds(bad)  # no host sync: an all-false mask resets nothing
     wp.synchronize_device(sim.device)
@@ -125,6 +129,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
         "object_bottom_end_min": round(float(lift.nan_to_num(math.inf).min()), 4),
         "object_bottom_end_max": round(float(lift.nan_to_num(-math.inf).max()), 4),
         "object_speed_end_max": round(float(sim.view(sim.state_0.body_qd)[obj_ids, :3].norm(dim=-1).nan_to_num(0).max()), 4),
+        "contacts_per_world": round(float(contacts) / samples / num_envs, 2),
         "solver_iterations_mean": round(float(niter_mean) / samples, 3),
         "solver_iterations_worst_world_by_quarter": [round(float(w) / max(c, 1), 3)
                                                      for w, c in zip(niter_worst, quarter_samples)],

@@ -36,8 +36,15 @@ class SolverSettings:
     """Contact stiffness (N/m) and damping (N s/m) of every shape, Isaac Lab's rough preset."""
     margin: float = 0.0
     gap: float = 0.02
-    """Contact detection gap (m): pairs closer than this become (speculative) contacts. Newton's default 0.1 m
-    triples the contact count of feet and objects on a height field; 2 cm covers 4 m/s at 200 Hz."""
+    """Contact detection gap (m) of a shape pair: pairs closer than this become (speculative) contacts. Newton adds
+    the two shapes' own gaps, so every shape gets half of it. 2 cm covers a 4 m/s approach at 200 Hz; a foot sphere
+    on a height field makes a contact with each triangle within the gap (until stop 18 every shape had the whole
+    2 cm, a 4 cm pair gap: 20.8 contacts per rough world instead of 14.2, `benchmarks/contact_gap_profile.py`)."""
+
+    @property
+    def shape_gap(self) -> float:
+        """Gap (m) given to every shape, terrain included: half the pair's."""
+        return self.gap / 2
     contacts_per_robot: int = 24
     contacts_extra: int = 40
     """nconmax per world = contacts_per_robot * n + contacts_extra (rough terrain doubles it)."""
@@ -185,11 +192,11 @@ def build_scene(spec: TaskSpec, num_envs: int, device: str | None = None,
                       label_prefix="object")
 
     for k in range(world.shape_count):
-        world.shape_gap[k] = settings.gap
+        world.shape_gap[k] = settings.shape_gap
     scene = assets.new_builder()
     scene.replicate(world, num_envs)
     ground_cfg = newton.ModelBuilder.ShapeConfig(mu=spec.terrain.dynamic_friction, ke=settings.contact_ke,
-                                                 kd=settings.contact_kd, margin=settings.margin, gap=settings.gap)
+                                                 kd=settings.contact_kd, margin=settings.margin, gap=settings.shape_gap)
     heights = None
     if rough:
         heights = rough_heights(spec)  # [row=y, col=x] as Newton's Heightfield

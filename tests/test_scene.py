@@ -10,11 +10,16 @@ from conquer_sim.scene import build_scene
 from conquer_sim.tasks import CANONICAL_TASK_IDS, get_task, make_task
 
 
-@pytest.mark.parametrize("task, num_envs", [
-    ("1d-cube-flat", 16), ("1d-cube-rough", 16), ("3d-cuboid-flat", 4), ("3d-tri-rough", 4),
+@pytest.mark.parametrize("task, num_envs, contacts", [
+    ("1d-cube-flat", 16, (7.5, 8.5)), ("1d-cube-rough", 16, (15.0, 19.5)), ("3d-cuboid-flat", 4, (15.5, 16.5)),
+    ("3d-tri-rough", 4, (36.0, 50.0)),
 ])
-def test_go2_holds_default_pose_for_5_s(task, num_envs):
+def test_go2_holds_default_pose_for_5_s(task, num_envs, contacts):
     r = hold_pose(get_task(task), num_envs, 5.0, "cpu")
+    # contacts per world: 4 feet per robot + 4 box corners on flat; on a height field a foot meets each triangle
+    # within the 2 cm pair gap (stop 18: 17.3 and 41.4 per world; the 4 cm pair gap before made 21.1 and 62.3)
+    assert contacts[0] <= r["contacts_per_world"] <= contacts[1], r
+    assert r["solver_iterations_mean"] >= 1 and len(r["solver_iterations_worst_world_by_quarter"]) == 4
     assert r["nan_resets"] == 0 and r["overflow_world_steps"] == 0
     assert r["bodies_per_robot"] == 13 and r["dofs_per_robot"] == 18
     # base height above the local terrain: PD at stiffness 25 sags a little, collapsed is below 0.15 m
