@@ -33,6 +33,7 @@ def _cmd_check_env(args) -> int:
     from conquer_sim.tasks import get_task
 
     spec = get_task(args.task)  # fail fast on a bad id, before Warp starts
+    _quiet_warp()  # Warp's module-load lines would interleave with the report (`--json` must parse)
     from conquer_sim.check import hold_pose
 
     report = hold_pose(spec, args.num_envs, args.seconds, args.device)

@@ -1,7 +1,11 @@
 """Scenes on CPU: the Go2 holds its default pose on flat and rough terrain, objects react to pushes, every canonical
 task builds."""
 
+import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -79,3 +83,13 @@ def test_every_canonical_task_builds(task):
     assert math.isclose(s.info["object_mass"], spec.object.mass, rel_tol=1e-4)
     assert s.model.body_count == 2 * (13 * n + 1)
     assert (s.terrain_heights is None) == (spec.terrain.kind == "flat")
+
+
+def test_check_env_command_prints_a_report_that_parses():
+    # a fresh process, as a newcomer runs it: Warp's module-load lines must not reach stdout
+    out = subprocess.run([sys.executable, "-m", "conquer_rl.cli", "check-env", "--task", "2d-cuboid-flat-point",
+                          "--num-envs", "2", "--seconds", "0.5", "--device", "cpu", "--json"],
+                         capture_output=True, text=True, check=True, cwd=Path(__file__).parent.parent)
+    r = json.loads(out.stdout)
+    assert r["task"] == "2d-cuboid-flat-point" and r["num_envs"] == 2 and r["control_steps"] == 25
+    assert r["nan_resets"] == 0 and r["control_steps_per_s"] > 0
