@@ -50,10 +50,9 @@ def _cmd_check_env(args) -> int:
 
 
 def _quiet_warp() -> None:
-    if not os.environ.get("CONQUER_VERBOSE"):
-        from conquer_sim import quiet_warp
+    from conquer_sim import quiet_warp
 
-        quiet_warp()
+    quiet_warp()
 
 
 def _cmd_train(args) -> int:

@@ -64,9 +64,10 @@ def run(args) -> int:
 
     from PIL import Image
 
-    from conquer_sim import render
+    from conquer_sim import quiet_warp, render
     from conquer_sim.env import PushEnv
 
+    quiet_warp()  # Warp's banner and module-load lines would come before the JSON result on stdout
     if args.world < 0:
         raise SystemExit(f"--world {args.world}: must be >= 0")
     env = PushEnv(args.task, num_envs=args.num_envs or args.world + 1, device=args.device, seed=args.seed)

@@ -1,6 +1,10 @@
 """Rendering: Newton's ray-traced views show the simulated state (object yellow where the object is, robots, target)."""
 
 import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,18 +162,20 @@ def test_scripted_push_moves_the_object(point_env):
     assert (moved > 0.3).all(), moved
 
 
-def test_render_cli(tmp_path, capsys):
+def test_render_cli(tmp_path):
     from conquer_rl import render_cli
 
+    # a fresh process, as a user runs it: stdout is the JSON result alone (Warp's banner and module lines quiet)
+    out = subprocess.run([sys.executable, "-m", "conquer_rl.cli", "render", "--task", "1d-cube-flat-point", "--out",
+                          str(tmp_path), "--steps", "10", "--gif", "--policy", "push", "--width", "96", "--height",
+                          "72", "--view", "top"], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).parent.parent)
+    result = json.loads(out.stdout)
+    for name in ("side", "top", "gif"):
+        with Image.open(result[name]) as im:
+            assert im.size == (96, 72)
     parser = argparse.ArgumentParser()
     render_cli.register(parser.add_subparsers(dest="cmd"))
-    args = parser.parse_args(["render", "--task", "1d-cube-flat-point", "--out", str(tmp_path), "--steps", "10",
-                              "--gif", "--policy", "push", "--width", "96", "--height", "72", "--view", "top"])
-    assert args.func(args) == 0
-    for name in ("side.png", "top.png", "rollout.gif"):
-        with Image.open(tmp_path / name) as im:
-            assert im.size == (96, 72)
-    assert '"top"' in capsys.readouterr().out
     with pytest.raises(SystemExit):
         parser.parse_args(["render"])  # --task is required
 

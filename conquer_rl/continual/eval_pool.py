@@ -29,10 +29,9 @@ def _worker_init(device: str, parent: int) -> None:
 
     global _ENVS
     torch.set_num_threads(1)
-    if not os.environ.get("CONQUER_VERBOSE"):
-        from conquer_sim import quiet_warp
+    from conquer_sim import quiet_warp
 
-        quiet_warp()
+    quiet_warp()
     _ENVS = EvalEnvs(device)
 
     def watch_parent():
