@@ -40,11 +40,6 @@ class SolverSettings:
     the two shapes' own gaps, so every shape gets half of it. 2 cm covers a 4 m/s approach at 200 Hz; a foot sphere
     on a height field makes a contact with each triangle within the gap (until stop 18 every shape had the whole
     2 cm, a 4 cm pair gap: 20.8 contacts per rough world instead of 14.2, `benchmarks/contact_gap_profile.py`)."""
-
-    @property
-    def shape_gap(self) -> float:
-        """Gap (m) given to every shape, terrain included: half the pair's."""
-        return self.gap / 2
     contacts_per_robot: int = 24
     contacts_extra: int = 40
     """nconmax per world = contacts_per_robot * n + contacts_extra (rough terrain doubles it)."""
@@ -58,6 +53,11 @@ class SolverSettings:
     1.2 m, covers ~80 cells), so the plane is the same support, while the object-vs-field triangle tests
     (~290 triangle pairs per 1 m cube per physics step) were most of a rough step's collision time. Robots still
     walk on the height field."""
+
+    @property
+    def shape_gap(self) -> float:
+        """Gap (m) given to every shape, terrain included: half the pair's."""
+        return self.gap / 2
 
     def object_on_support_plane(self, spec: TaskSpec) -> bool:
         return (spec.terrain.kind == "rough" and self.object_support_side > 0
