@@ -55,6 +55,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     h_sum = torch.zeros((), device=dev)
     nan_resets = torch.zeros((), dtype=torch.long, device=dev)
     overflow_steps = torch.zeros((), dtype=torch.long, device=dev)
+    solver_limit_steps = torch.zeros((), dtype=torch.long, device=dev)
     overflow = sim.view(sim.overflow_bits)
     # MuJoCo-Warp's solver iterates (inside the CUDA graph's conditional loop) until the last world has converged,
     # so a step costs the worst world's iteration count: sampled at the control step's last physics step
@@ -84,7 +85,8 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
         one_step(k)
         bad = sim.nonfinite_worlds()
         nan_resets += bad.sum()
-        overflow_steps += (overflow != 0).sum()
+        overflow_steps += (overflow & ~Simulator.SOLVER_LIMIT_BITS != 0).sum()
+        solver_limit_steps += (overflow & Simulator.SOLVER_LIMIT_BITS != 0).sum()
         if k % 10 == 0:
             base = body_q[base_ids]  # (E, n, 7)
             h = base[..., 2] - scene.height_at(base[..., :2])
@@ -134,6 +136,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
         "solver_iterations_worst_world_by_quarter": [round(float(w) / max(c, 1), 3)
                                                      for w, c in zip(niter_worst, quarter_samples)],
         "nan_resets": int(nan_resets), "overflow_world_steps": int(overflow_steps),
+        "solver_limit_world_steps": int(solver_limit_steps),
         "build_s": round(build_s, 3), "solver_init_s": round(init_s, 3), "first_step_s": round(first_step_s, 3),
         "checked_control_steps_per_s": round(checked_rate, 1), "timed_steps": timed_steps,
         "control_steps_per_s": round(ctrl_steps_per_s, 1),

@@ -32,6 +32,9 @@ class Simulator:
     (`terrain_contact`), both from `newton.sensors.SensorContact` over the pipeline's contacts.
     """
 
+    SOLVER_LIMIT_BITS = int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
+    """Overflow bits that report an iteration limit reached (an accuracy note), not a buffer too small."""
+
     def __init__(self, scene: Scene, use_cuda_graph: bool = True, external_wrenches: bool = False):
         self.scene = scene
         spec, model, st = scene.spec, scene.model, scene.settings

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from conquer_sim.check import hold_pose
-from conquer_sim.scene import build_scene
+from conquer_sim.scene import SolverSettings, build_scene
 from conquer_sim.tasks import CANONICAL_TASK_IDS, get_task, make_task
 
 
@@ -24,11 +24,18 @@ def test_go2_holds_default_pose_for_5_s(task, num_envs, contacts):
     # within the 2 cm pair gap (stop 18: 17.3 and 41.4 per world; the 4 cm pair gap before made 21.1 and 62.3)
     assert contacts[0] <= r["contacts_per_world"] <= contacts[1], r
     assert r["solver_iterations_mean"] >= 1 and len(r["solver_iterations_worst_world_by_quarter"]) == 4
-    assert r["nan_resets"] == 0 and r["overflow_world_steps"] == 0
+    assert r["nan_resets"] == 0 and r["overflow_world_steps"] == 0 and r["solver_limit_world_steps"] == 0
     assert r["bodies_per_robot"] == 13 and r["dofs_per_robot"] == 18
     # base height above the local terrain: PD at stiffness 25 sags a little, collapsed is below 0.15 m
     assert 0.22 <= r["base_height_min"] and r["base_height_max"] <= 0.40, r
     assert r["object_displacement_max"] < 0.05, r  # nobody pushes: the object stays put
+
+
+def test_solver_limits_are_counted_apart_from_overflow():
+    # one solver iteration cannot converge: MuJoCo-Warp sets its ITERATIONS bit, an accuracy note, not a buffer
+    # overflow (a walking Go2 on rough terrain meets the line-search limit now and then, stop 18)
+    r = hold_pose(get_task("1d-cube-flat"), 2, 1.0, "cpu", settings=SolverSettings(iterations=1))
+    assert r["solver_limit_world_steps"] > 0 and r["overflow_world_steps"] == 0 and r["nan_resets"] == 0, r
 
 
 def test_object_pushed_by_external_force_moves_then_rests():
