@@ -73,6 +73,8 @@ def make_scene(n_worlds, n_robots=1, terrain="flat", **kw):
         z[30:50, 30:50] = 0.0  # keep robot/box spawn area flat-ish
         hf = newton.Heightfield(data=z, nrow=nr, ncol=nc, hx=hx, hy=hy)
         s.add_shape_heightfield(heightfield=hf)
+    if os.environ.get("PROBE_GAP"):  # the terrain too, as the product (until stop 18 it kept Newton's 0.1 m)
+        s.shape_gap[-1] = float(os.environ["PROBE_GAP"])
     m = s.finalize()
     return m
 
