@@ -19,7 +19,6 @@ import torch
 from conquer_rl.train import load_policy
 from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
-from conquer_sim.sim import Simulator
 
 
 def main():
@@ -46,9 +45,8 @@ def main():
         pair = sim.view(sim.contacts.rigid_contact_shape0)[:c].long(), sim.view(sim.contacts.rigid_contact_shape1)[:c].long()
         per_world = torch.bincount(torch.maximum(shape_world[pair[0]], shape_world[pair[1]]), minlength=E)
         most, total = max(most, int(per_world.max())), total + c
-        bits = sim.view(sim.overflow_bits)
-        overflow_steps += int((bits & ~Simulator.SOLVER_LIMIT_BITS != 0).sum())
-        limit_steps += int((bits & Simulator.SOLVER_LIMIT_BITS != 0).sum())
+        overflowed, at_limit = sim.overflowed_worlds()
+        overflow_steps, limit_steps = overflow_steps + int(overflowed.sum()), limit_steps + int(at_limit.sum())
     print(f"{a.task}: {E} worlds x {a.steps} control steps, nconmax {sim.nconmax}: contacts per world mean "
           f"{total / a.steps / E:.1f}, most {most}; overflow world-steps {overflow_steps}, solver-limit world-steps "
           f"{limit_steps}; {time.perf_counter() - t0:.0f} s", flush=True)

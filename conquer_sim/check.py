@@ -56,7 +56,6 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     nan_resets = torch.zeros((), dtype=torch.long, device=dev)
     overflow_steps = torch.zeros((), dtype=torch.long, device=dev)
     solver_limit_steps = torch.zeros((), dtype=torch.long, device=dev)
-    overflow = sim.view(sim.overflow_bits)
     # MuJoCo-Warp's solver iterates (inside the CUDA graph's conditional loop) until the last world has converged,
     # so a step costs the worst world's iteration count: sampled at the control step's last physics step
     niter = sim.view(sim.solver.mjw_data.solver_niter)
@@ -85,8 +84,9 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
         one_step(k)
         bad = sim.nonfinite_worlds()
         nan_resets += bad.sum()
-        overflow_steps += (overflow & ~Simulator.SOLVER_LIMIT_BITS != 0).sum()
-        solver_limit_steps += (overflow & Simulator.SOLVER_LIMIT_BITS != 0).sum()
+        overflowed, at_limit = sim.overflowed_worlds()
+        overflow_steps += overflowed.sum()
+        solver_limit_steps += at_limit.sum()
         if k % 10 == 0:
             base = body_q[base_ids]  # (E, n, 7)
             h = base[..., 2] - scene.height_at(base[..., :2])

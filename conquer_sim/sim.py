@@ -90,6 +90,7 @@ class Simulator:
         self._joint_mask = wp.zeros(model.articulation_count, dtype=wp.bool, device=self.device)
         self._joint_mask_t = self.view(self._joint_mask)
         self._joint_q_t, self._joint_qd_t = self.view(self.state_0.joint_q), self.view(self.state_0.joint_qd)
+        self._overflow_t = self.view(self.overflow_bits)
 
     # ---------------------------------------------------------------------------------------------------------
     def _physics_step(self):
@@ -155,6 +156,12 @@ class Simulator:
             self._joint_qd_t.copy_(torch.where(sel, joint_qd, self._joint_qd_t))
         self._joint_mask_t.copy_(world_mask[self._articulation_world])  # eval_fk's mask is per articulation
         newton.eval_fk(self.model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0, mask=self._joint_mask)
+
+    def overflowed_worlds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(E,) bool twice, over the last control step: worlds whose buffers overflowed (contacts or constraints
+        dropped), and worlds whose solver stopped at an iteration limit (`SOLVER_LIMIT_BITS`). No host sync."""
+        bits = self._overflow_t
+        return (bits & ~self.SOLVER_LIMIT_BITS) != 0, (bits & self.SOLVER_LIMIT_BITS) != 0
 
     def nonfinite_worlds(self) -> torch.Tensor:
         """(E,) bool: worlds whose body poses or velocities are not finite."""
