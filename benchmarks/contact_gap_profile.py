@@ -74,7 +74,7 @@ def main():
     ap.add_argument("--out", default=None, help="JSON file of the results")
     a = ap.parse_args()
     quiet_warp()
-    results = []
+    device_name, results = wp.get_device(a.device).name, []
     for gap in a.gaps:
         r = profile(a.task, a.worlds, gap, a.device, kernels=a.kernels)
         results.append(r)
@@ -83,9 +83,8 @@ def main():
               f"{r['base_height_max']:.3f} m", flush=True)
         for name, ms, launches in r["kernels"]:
             print(f"  {ms:8.3f} ms {launches:6.1f} launches  {name}", flush=True)
-        if a.out:
-            name = wp.get_device(a.device).name
-            json.dump({"benchmark": "contact_gap_profile", "device_name": name, "results": results},
+        if a.out:  # after every gap, so a device call cut off still returns the gaps it finished
+            json.dump({"benchmark": "contact_gap_profile", "device_name": device_name, "results": results},
                       open(a.out, "w"), indent=1)
 
 

@@ -12,11 +12,12 @@ W=${1:-4096}; R=${2:-"1 2 3"}; T=${3:-flat}; TAG=${4:-run}
 export PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || echo "editable install failed"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu_$TAG.txt"
+WMAX=$(printf '%s\n' $W | sort -n | tail -1)
 if [ -n "${KERNELS:-}" ]; then
-  python3 benchmarks/contact_gap_profile.py --device cuda --task "$KERNELS" --worlds $(printf '%s\n' $W | sort -n | tail -1) \
+  python3 benchmarks/contact_gap_profile.py --device cuda --task "$KERNELS" --worlds $WMAX \
     --gaps ${GAP:-0.02} --kernels 25 --out "$OUT/kernels_$TAG.json" 2>&1 | grep -v -i "warn\|^Module" | cut -c1-300
 fi
-PW=${PROBE_WORLDS:-$(printf '%s\n' $W | sort -n | tail -1)}
+PW=${PROBE_WORLDS:-$WMAX}
 for t in $T; do  # terrain by terrain, so a call cut off at its limit still returns whole terrains
   python3 benchmarks/physics_throughput.py --device cuda --worlds $W --robots $R --terrain $t ${GAP:+--gap $GAP} --out "$OUT/physics_$TAG.json" 2>&1 | grep -E "PROGRESS|RESULT|Error|error|exceeded|overflow" | cut -c1-600
   [ "${PROBE:-1}" = 0 ] && continue
