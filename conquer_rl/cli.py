@@ -7,6 +7,8 @@ import json
 import os
 import sys
 
+from conquer_sim import quiet_warp
+
 from .pretrained import POINT_MINI_BACKBONE
 
 POINT_DEMO_BUDGET = 40
@@ -33,7 +35,7 @@ def _cmd_check_env(args) -> int:
     from conquer_sim.tasks import get_task
 
     spec = get_task(args.task)  # fail fast on a bad id, before Warp starts
-    _quiet_warp()  # Warp's module-load lines would interleave with the report (`--json` must parse)
+    quiet_warp()  # Warp's module-load lines would interleave with the report (`--json` must parse)
     from conquer_sim.check import hold_pose
 
     report = hold_pose(spec, args.num_envs, args.seconds, args.device)
@@ -49,17 +51,11 @@ def _cmd_check_env(args) -> int:
     return 0 if ok else 1
 
 
-def _quiet_warp() -> None:
-    from conquer_sim import quiet_warp
-
-    quiet_warp()
-
-
 def _cmd_train(args) -> int:
     from .mappo import MappoConfig
     from .train import BASE_MIX, TrainConfig, train
 
-    _quiet_warp()
+    quiet_warp()
     mode = args.mode or ("adapter" if args.backbone else "base")
     tasks = tuple(args.task) if args.task else (BASE_MIX if mode == "base" else None)
     if not tasks:
@@ -86,7 +82,7 @@ def _cmd_train(args) -> int:
 def _cmd_eval(args) -> int:
     from .train import evaluate_skill
 
-    _quiet_warp()
+    quiet_warp()
     r = evaluate_skill(args.skill, args.task, args.episodes, args.device, args.seed, args.backbone)
     if args.json:
         print(json.dumps(r, indent=1))
@@ -118,7 +114,7 @@ def _cmd_stream(args) -> int:
     from .continual.stream import METHODS, STREAMS, Stream, StreamConfig, format_table, resolve_stream
     from .mappo import MappoConfig
 
-    _quiet_warp()
+    quiet_warp()
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     cpu_demo = args.stream is None and device == "cpu"
     stream = args.stream or ("point-mini" if cpu_demo else "canonical14")
@@ -153,7 +149,7 @@ def _cmd_stream(args) -> int:
 def _cmd_transfer(args) -> int:
     from .continual.transfer import format_transfer, leave_one_out
 
-    _quiet_warp()
+    quiet_warp()
     result = leave_one_out(args.dir, top_k=args.top_k)
     print(json.dumps(result, indent=1) if args.json else format_transfer(result))
     return 0
