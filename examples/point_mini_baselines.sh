@@ -6,8 +6,8 @@
 #   bash examples/point_mini_baselines.sh [RUNS_DIR] [REPORT_DIR]
 set -euo pipefail
 RUNS=${1:-runs/point-mini}; REPORT=${2:-$RUNS/report}
-for m in conquer finetune ewc scratch multihead random multitask; do
-  for s in 0 1 2; do
+for s in 0 1 2; do  # seed by seed: a cut-short sweep still has every method on its finished seeds
+  for m in conquer finetune ewc scratch multihead random multitask; do
     conquer stream --method "$m" --seed "$s" --device cpu --out "$RUNS/$m-s$s" | tail -12
   done
 done
