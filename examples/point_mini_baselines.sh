@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The CPU demo stream (point-mini: 4 tasks, 40 adapter iterations each, 64 worlds, 32 evaluation episodes per entry,
 # the shipped backbone) for Conquer and every baseline over seeds 0-2, in the same harness and budget, then one
-# report over all runs (README "CPU baselines"). About 5-9 min per run on 2 cores (scratch and multihead ~5 min),
-# ~2.2 h for the 21 runs; a run already finished is read back, an interrupted one resumes.
+# report over all runs (README "CPU baselines"). About 5-11 min per run on 2 cores (scratch and multihead ~5 min),
+# ~2.6 h for the 21 runs (stop 19); a run already finished is read back, an interrupted one resumes.
 #   bash examples/point_mini_baselines.sh [RUNS_DIR] [REPORT_DIR]
 set -euo pipefail
 RUNS=${1:-runs/point-mini}; REPORT=${2:-$RUNS/report}
