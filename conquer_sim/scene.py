@@ -7,6 +7,7 @@ checked against `model.body_world` at build time.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -154,6 +155,16 @@ def _add_object_support_plane(scene: newton.ModelBuilder, field: int, cfg, top: 
         base = w * shapes_per_world
         for k in range(shapes_per_world):
             scene.add_shape_collision_filter_pair(base + k, field if k >= first_object_shape else plane)
+
+
+def physics_fingerprint(spec: TaskSpec, settings: SolverSettings | None = None) -> str:
+    """16 hex digits over what a task's simulation is made of: its spec, the solver settings and the robot (the Go2's
+    USD file, or the point robot's constants). A stream keys its memoised evaluations with it, so an SR measured
+    under other physics (e.g. before stop 18 halved the pair contact gap) is re-measured instead of reused."""
+    robot = (assets.GO2_USD.read_bytes() if spec.embodiment == "go2" else
+             repr((assets.POINT_SIZE, assets.POINT_MASS, assets.POINT_HOVER_Z, assets.POINT_MAX_SPEED,
+                   assets.POINT_DRIVE_KD, assets.POINT_EFFORT)).encode())
+    return hashlib.sha256(repr((spec, settings or SolverSettings())).encode() + robot).hexdigest()[:16]
 
 
 def robot_template(spec: TaskSpec, shape_cfg) -> newton.ModelBuilder:

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from conquer_sim.check import hold_pose
-from conquer_sim.scene import SolverSettings, build_scene
+from conquer_sim.scene import SolverSettings, build_scene, physics_fingerprint
 from conquer_sim.tasks import CANONICAL_TASK_IDS, get_task, make_task
 
 
@@ -69,6 +69,18 @@ def test_rough_objects_rest_on_the_fields_top_level_and_slide():
     # a 0.3 m cube is too small to be carried by the top level alone: it keeps the height field
     small = build_scene(make_task(1, "cube", (0.3, 0.3, 0.3), 2.0, "rough"), 1, device="cpu")
     assert "object_support" not in small.model.shape_label
+
+
+def test_physics_fingerprint_names_what_the_simulation_is_made_of():
+    """Stable for the same physics; another task, another solver setting or another robot asset changes it."""
+    import dataclasses
+
+    cube = get_task("1d-cube-flat")
+    prints = {physics_fingerprint(cube), physics_fingerprint(get_task("1d-cube-rough")),
+              physics_fingerprint(get_task("1d-cube-flat-point")),
+              physics_fingerprint(cube, dataclasses.replace(SolverSettings(), gap=0.04)),
+              physics_fingerprint(dataclasses.replace(cube, episode_length_s=10.0))}
+    assert len(prints) == 5 and physics_fingerprint(cube) == physics_fingerprint(get_task("1d-cube-flat"))
 
 
 def test_point_embodiment_holds_still():

@@ -215,6 +215,30 @@ def test_a_moved_stream_reads_its_files_and_memo(uninterrupted, tmp_path, monkey
     assert s.write_summary()["R"] == json.loads((uninterrupted / "summary.json").read_text())["R"]
 
 
+def test_a_memo_from_other_physics_is_measured_again(uninterrupted, tmp_path, monkeypatch):
+    """Memoised evaluations are keyed by the task's physics (`physics_fingerprint`: spec, solver settings, robot), so
+    after a physics change (e.g. the contact gap) a resumed stream simulates again instead of reusing old SRs."""
+    import dataclasses
+    import shutil
+
+    import conquer_rl.continual.stream as stream_mod
+    import conquer_sim.scene as scene_mod
+
+    run = tmp_path / "run"
+    shutil.copytree(uninterrupted, run)
+    s = Stream.open(run)
+    skill = s.skill_of(TASKS[0])
+    old_key = s._eval_key(skill, TASKS[0])
+    assert old_key in s._evals
+    wider = dataclasses.replace(scene_mod.SolverSettings(), gap=0.04)
+    real = scene_mod.physics_fingerprint
+    monkeypatch.setattr(scene_mod, "physics_fingerprint", lambda spec, settings=None: real(spec, wider))
+    assert s._eval_key(skill, TASKS[0]) != old_key
+    ran = []
+    monkeypatch.setattr(stream_mod, "evaluate_skill", lambda *a, **k: ran.append(a[:2]) or {"sr": 0.5, "mean_return": 1.0})
+    assert s.success_rate(skill, TASKS[0]) == 0.5 and ran == [(skill, TASKS[0])]
+
+
 def test_worker_processes_evaluate_as_the_stream_process_does(uninterrupted, tmp_path):
     """`eval_workers`: the run's evaluations redone in 2 worker processes (a task's evaluations in one worker, in
     the env it built ahead, then reseeded) give the serial run's SR and mean return bit for bit; the worker count is

@@ -346,11 +346,11 @@ class Stream:
     def success_rate(self, skill: str, task: str, facts: bool = False):
         """SR of a skill on a task (fixed evaluation seed); the mean return goes to `self._last_return`.
 
-        An evaluation is a deterministic function of (skill tensors, backbone tensors, task, seed, episodes), so its SR
-        and return are memoised in `evals.json` (written at once; a killed run keeps them): an unchanged old skill
-        is not re-simulated in every later row of R (on a GPU an evaluation runs up to 1000 eager control steps; its
-        env is built once per task and reused, `EvalEnvs`). `facts` (the stage's own rollouts for the describer)
-        always simulates."""
+        An evaluation is a deterministic function of (skill tensors, backbone tensors, task and its physics
+        (`physics_fingerprint`), seed, episodes), so its SR and return are memoised in `evals.json` (written at once;
+        a killed run keeps them): an unchanged old skill is not re-simulated in every later row of R (on a GPU an
+        evaluation runs up to 1000 eager control steps; its env is built once per task and reused, `EvalEnvs`).
+        `facts` (the stage's own rollouts for the describer) always simulates."""
         key = self._eval_key(skill, task)
         if not facts and key in self._evals:
             hit = self._evals[key]
@@ -400,8 +400,11 @@ class Stream:
                  f"{time.perf_counter() - t0:.1f} s")
 
     def _eval_key(self, skill: str, task: str) -> str:
+        from conquer_sim.scene import physics_fingerprint
+        from conquer_sim.tasks import get_task
+
         return (f"{_content_digest(skill, SKILL_FORMAT)}|{_content_digest(self.backbone, BACKBONE_FORMAT)}|{task}|"
-                f"{self.cfg.eval_seed}|{self.cfg.eval_episodes}")
+                f"{physics_fingerprint(get_task(task))}|{self.cfg.eval_seed}|{self.cfg.eval_episodes}")
 
     def measured_sr(self, source_task: str, task: str) -> float | None:
         """The SR this stream measured for the library entry of `source_task` (its current revision, as routing
