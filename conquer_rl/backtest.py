@@ -143,11 +143,19 @@ class QueryResult:
 
     @property
     def embedding_hit(self) -> bool:
-        return self.embedding_task == self.task_id
+        return same_task(self.embedding_task, self.task_id)
 
     @property
     def facts_hit(self) -> bool:
-        return self.facts_task == self.task_id
+        return same_task(self.facts_task, self.task_id)
+
+
+def same_task(a: str | None, b: str) -> bool:
+    """Equal ids, or a canonical task and one of its point twins (same scene and instruction): a library of a point
+    stream answers the canonical queries."""
+    from conquer_sim.tasks import canonical_twin
+
+    return canonical_twin(a) == canonical_twin(b)
 
 
 @dataclass
@@ -208,7 +216,10 @@ def run_backtest(library, embedder, queries: list[tuple[str, str]] | str | os.Pa
                  sr_lookup: Callable[[str, str], float | None] | None = None, partial: bool = False) -> BacktestReport:
     """Route every query to the library's centroids (both routings); see the module docstring. `partial` (a
     stream's library before its last stage) leaves out the queries of tasks the library has no skill for instead of
-    refusing them."""
+    refusing them. A query hits an entry of its task or of the task's point twin (`same_task`), so the canonical
+    queries run on a point stream's library; `sr_lookup` gets the library's own task ids."""
+    from conquer_sim.tasks import canonical_twin
+
     from .semantics.text import parse_task_facts
 
     qfile = str(queries) if not isinstance(queries, list) else "<list>"
@@ -217,12 +228,12 @@ def run_backtest(library, embedder, queries: list[tuple[str, str]] | str | os.Pa
     if len(library) == 0:
         raise BacktestError(f"library {library.path} is empty; build it first (build_scripted_library or training)")
     library._check_embedder(embedder)
-    by_task = {}
+    by_task = {}  # canonical twin of a task id -> its entry (`same_task`)
     for e in library.entries():
-        by_task.setdefault(e.task_id, e)
-    missing = sorted({t for t, _ in queries} - set(by_task))
+        by_task.setdefault(canonical_twin(e.task_id), e)
+    missing = sorted({t for t, _ in queries if canonical_twin(t) not in by_task})
     if missing and partial:
-        queries = [(t, q) for t, q in queries if t in by_task]
+        queries = [(t, q) for t, q in queries if canonical_twin(t) in by_task]
     elif missing:
         raise BacktestError(f"library {library.path} has no skill for tasks {missing} that the queries target")
     if not queries:
@@ -236,15 +247,17 @@ def run_backtest(library, embedder, queries: list[tuple[str, str]] | str | os.Pa
         ranked = library.rank(q, where=facts) if facts else []
         fallback = not ranked
         ftop, fd = ranked[0] if ranked else (top, d)
-        own = float(np.linalg.norm(by_task[tid].centroid - q))
+        own = float(np.linalg.norm(by_task[canonical_twin(tid)].centroid - q))
         results.append(QueryResult(tid, text, facts, top.id, top.task_id, d, own, ftop.id, ftop.task_id, fd, fallback))
     rep = BacktestReport(qfile, embedder.name, str(library.path), results, skipped_tasks=missing)
     if sr_lookup is not None:
         for routing in ("embedding", "facts"):
             for m in rep.misses(routing):
-                for key in ((m["retrieved_task"], m["task_id"]), (m["task_id"], m["task_id"])):
+                target = by_task[canonical_twin(m["task_id"])].task_id  # the target under the library's own id
+                for key, args in (((m["retrieved_task"], m["task_id"]), (m["retrieved_task"], target)),
+                                  ((m["task_id"], m["task_id"]), (target, target))):
                     if key not in rep.sr:
-                        rep.sr[key] = sr_lookup(*key)
+                        rep.sr[key] = sr_lookup(*args)
     return rep
 
 

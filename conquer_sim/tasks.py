@@ -357,6 +357,18 @@ for _tid in CANONICAL_TASK_IDS:
     register(_base.replace(task_id=f"{_tid}-point-mini", embodiment="point", canonical=False, episode_length_s=8.0,
                            target=dataclasses.replace(_base.target, radius=1.0, half_range=1.0), num_envs=64))
 
+TWIN_SUFFIXES = ("-point-mini", "-point")
+
+
+def canonical_twin(task_id: str | None) -> str | None:
+    """The canonical task a registered twin was made from (`1d-cube-flat-point-mini` -> `1d-cube-flat`: the same
+    scene and instruction); any other id unchanged."""
+    for suffix in TWIN_SUFFIXES:
+        if task_id and task_id.endswith(suffix) and task_id[:-len(suffix)] in CANONICAL_TASK_IDS:
+            return task_id[:-len(suffix)]
+    return task_id
+
+
 _VARIANT_RE = re.compile(
     r"^(?P<n>[1-4])d-(?P<shape>cube|cuboid|tri)-(?P<terrain>flat|rough)"
     r"(?:-(?P<size>[0-9.]+x[0-9.]+x[0-9.]+))?(?:-(?P<mass>[0-9.]+)kg)?(?:-(?P<emb>point|go2))?$"

@@ -266,6 +266,26 @@ def test_backtest_sr_slots_and_bad_query_files(scripted, minilm, tmp_path):
         load_queries(bad)
 
 
+def test_backtest_routes_canonical_queries_to_point_twins(minilm, tmp_path):
+    """A library of point-twin skills (a CPU stream's) answers the canonical query files: a hit is an entry of the
+    query's task or of its twin, and `sr_lookup` is asked under the library's own task ids."""
+    from conquer_sim.tasks import canonical_twin
+
+    twins = ["1d-cube-flat-point-mini", "1d-cube-rough-point-mini", "2d-tri-flat-point-mini"]
+    assert [canonical_twin(t) for t in twins] == ["1d-cube-flat", "1d-cube-rough", "2d-tri-flat"]
+    assert canonical_twin("1d-cube-flat") == "1d-cube-flat" and canonical_twin("9x-point") == "9x-point"
+    lib, _ = build_scripted_library(tmp_path / "lib", minilm, task_ids=twins, K=4)
+    queries = [(canonical_twin(t), get_task(t).instruction) for t in twins]
+    asked = []
+    rep = run_backtest(lib, minilm, queries + [("1d-cube-flat", "a robot pushes something across rough ground")],
+                       sr_lookup=lambda src, tgt: asked.append((src, tgt)) or 0.25)
+    assert rep.total == 4 and rep.hits("embedding") >= 3
+    assert all(r.embedding_hit for r in rep.results[:3])
+    assert rep.misses("embedding") and {x for pair in asked for x in pair} <= set(twins)
+    with pytest.raises(BacktestError, match="no skill for tasks"):
+        run_backtest(lib, minilm, [("3d-tri-rough", "three robots push a prism over rough ground")])
+
+
 def test_cli_list_show_retrieve_backtest(scripted, capsys):
     from conquer_rl.library_cli import main
 

@@ -385,6 +385,15 @@ def test_backtest_on_a_stream_library(uninterrupted, tmp_path, capsys):
     assert s.measured_sr("1d-cube-rough", TASKS[0]) is None
     for m in out["misses"]:
         assert m["sr_own"] == s.measured_sr(m["task_id"], m["task_id"])
+    # the canonical ids that the project's query files use reach the point twins' entries, with the same routing
+    canonical = tmp_path / "canonical.tsv"
+    canonical.write_text(q.read_text().replace("-point-mini\t", "\t"))
+    assert cli(["library", "backtest", "--stream", str(uninterrupted), "--queries", str(canonical), "--json"]) == 0
+    twin = json.loads(capsys.readouterr().out)
+    assert twin["total"] == 2 and twin["skipped_tasks"] == ["1d-cube-rough"] and twin["hits"] == out["hits"]
+    for a, b in zip(out["misses"], twin["misses"]):
+        assert (a["retrieved_task"], a["sr_own"], a["sr_retrieved_on_target"]) == \
+            (b["retrieved_task"], b["sr_own"], b["sr_retrieved_on_target"])
 
 
 def test_go2_stream_runs_the_gpu_streams_path_on_cpu(tmp_path, monkeypatch):
