@@ -223,8 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     st = sub.add_parser("stream", help="run the continual retrieve-adapt-update stream (Algorithms 1-2) and print "
                                        "its metrics; with no arguments on a CPU: a ~10 min point-robot demo")
-    st.add_argument("--stream", help="canonical14, point-mini, a task id, a comma-separated list of task ids, or a "
-                                     "file (default: point-mini on CPU, canonical14 on GPU)")
+    st.add_argument("--stream", help="canonical14, point-mini, canonical14-point-mini (the 14 tasks' CPU twins), a "
+                                     "task id, a comma-separated list of task ids, or a file (default: point-mini on "
+                                     "CPU, canonical14 on GPU)")
     st.add_argument("--method", default="conquer",
                     choices=["conquer", "finetune", "ewc", "scratch", "multihead", "random", "multitask"])
     st.add_argument("--budget", type=int, help="MAPPO iterations per task (default 500; %d for point-mini)"

@@ -37,6 +37,8 @@ STREAMS = {
                    "3d-cuboid-flat-point-mini"),
 }
 """Named streams (a stream is data: a list of task ids, or a file with one id per line)."""
+# the paper's order on the CPU twins; its library answers the canonical query files (`backtest.same_task`)
+STREAMS["canonical14-point-mini"] = tuple(f"{t}-point-mini" for t in STREAMS["canonical14"])
 
 METHODS = {
     # method: (training mode, adapter initialisation, evaluation routing)
