@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from conquer_rl.continual import metrics
-from conquer_rl.continual.stream import Stream, StreamConfig, format_table
+from conquer_rl.continual.stream import Stream, StreamConfig, format_table, stream_eta
 from conquer_rl.library import SkillLibrary
 from conquer_rl.mappo import MappoConfig
 from conquer_rl.skills import SKILL_FORMAT, read_artifact
@@ -68,6 +68,13 @@ def test_matrix_metrics_and_task_aware_exactness(uninterrupted):
     # the old skill re-evaluated after the next stage scores exactly what it scored when it was trained
     assert Rt[1, 0] == Rt[0, 0] and rets[1][0] == rets[0][0]
     assert s["bwt_task_aware"] == 0.0
+
+
+def test_eta_counts_the_stages_this_call_finished():
+    """This call's mean stage time times the stages left, whatever earlier calls finished (the progress line used
+    to divide by a count that fell to 1 once a resumed or long call had finished a stage)."""
+    assert stream_eta(300.0, 2, 7) == 1050.0
+    assert stream_eta(40.0, 0, 3) == 120.0  # before any stage finished: the elapsed time per stage
 
 
 def test_old_adapters_stay_bit_identical(uninterrupted):

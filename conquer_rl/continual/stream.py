@@ -73,6 +73,11 @@ def resolve_stream(stream: str) -> tuple[str, ...]:
                      "ids, or a file with one task id per line")
 
 
+def stream_eta(elapsed: float, done_this_call: int, remaining: int) -> float:
+    """Seconds left (s): the mean time of this call's finished stages times the stages left."""
+    return remaining * elapsed / max(1, done_this_call)
+
+
 @dataclass
 class StreamConfig:
     stream: str
@@ -310,11 +315,11 @@ class Stream:
         return self.write_summary()
 
     def _run_stages(self, stages: list[str], t0: float) -> None:
+        finished_before = len(self.state["done"])  # stages of earlier calls: the ETA counts this call's only
         for k, stage in enumerate(stages):
             if stage in self.state["done"]:
                 continue
             elapsed = time.perf_counter() - t0
-            done_now = max(1, k - len(self.state["done"]) + 1)
             self.log(f"[stream] stage {k}/{len(stages) - 1} {stage} ({self.cfg.method}); "
                      f"{elapsed:.0f} s this call")
             if stage == "base":
@@ -324,8 +329,9 @@ class Stream:
             else:
                 self._task_stage(k - 1)
             self._commit(stage)
-            remaining = len(stages) - k - 1
-            self.log(f"[stream] finished {stage}; ETA {remaining * (time.perf_counter() - t0) / done_now:.0f} s")
+            eta = stream_eta(time.perf_counter() - t0, len(self.state["done"]) - finished_before,
+                             len(stages) - len(self.state["done"]))
+            self.log(f"[stream] finished {stage}; ETA {eta:.0f} s")
 
     def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None) -> TrainConfig:
         # the stream evaluates every skill itself (eval_episodes=0); a stage that may be resumed on a GPU writes its
