@@ -3,7 +3,7 @@
     conquer library [--library DIR] list [--json]
     conquer library [--library DIR] show ID [--json]
     conquer library [--library DIR] retrieve "TEXT" [--facts] [--json]
-    conquer library [--library DIR] backtest [--queries FILE] [--scripted] [--json]
+    conquer library [--library DIR] backtest [--queries FILE] [--scripted | --stream DIR [--evaluate]] [--json]
     conquer library [--library DIR] build-scripted [--tasks ID ...]
     conquer library calibrate [--repeats N] [--json]
 
@@ -46,6 +46,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--stream", default=None, metavar="DIR",
                    help="run on the library of the stream run in DIR (a finished or partial one): the queries of "
                         "tasks it has not trained are left out, and each miss shows the SRs the stream measured")
+    s.add_argument("--evaluate", action="store_true",
+                   help="with --stream: simulate the misses' SR pairs the stream never ran (its episodes and seed; "
+                        "added to its evals.json) instead of leaving them empty")
     s.add_argument("--json", action="store_true", help="print hits, total and the misses as JSON")
     s = sub.add_parser("build-scripted", help="create --library from FactsDescriber texts of scripted rollouts")
     s.add_argument("--tasks", nargs="*", default=None, help="task ids (default: the 14 canonical tasks)")
@@ -140,6 +143,8 @@ def _cmd_backtest(args) -> int:
     from .backtest import PROJECT_QUERIES, build_scripted_library, run_backtest
 
     queries = args.queries or str(PROJECT_QUERIES)
+    if args.evaluate and not args.stream:
+        raise SystemExit("--evaluate needs --stream DIR (the evaluations use the stream's backbone, episodes and seed)")
     if args.scripted:
         emb = _embedder_for(None)
         with tempfile.TemporaryDirectory(prefix="conquer-scripted-lib-") as d:
@@ -149,9 +154,15 @@ def _cmd_backtest(args) -> int:
     elif args.stream:
         from .continual.stream import Stream
 
-        stream = Stream.open(args.stream)
+        stream = Stream.open(args.stream, log=lambda m: print(m, file=sys.stderr))  # stdout may be the JSON
+        if args.evaluate and stream.cfg.device.startswith("cuda"):
+            import torch
+
+            if not torch.cuda.is_available():
+                raise SystemExit(f"--evaluate: {args.stream} is a CUDA stream; simulate its pairs on a GPU machine")
         emb = _embedder_for(stream.library.embedder_name)
-        rep = run_backtest(stream.library, emb, queries, sr_lookup=stream.measured_sr, partial=True)
+        lookup = (lambda src, tgt: stream.measured_sr(src, tgt, simulate=True)) if args.evaluate else stream.measured_sr
+        rep = run_backtest(stream.library, emb, queries, sr_lookup=lookup, partial=True)
     else:
         lib = _open(args)
         emb = _embedder_for(lib.embedder_name)

@@ -403,6 +403,28 @@ def test_backtest_on_a_stream_library(uninterrupted, tmp_path, capsys):
             (b["retrieved_task"], b["sr_own"], b["sr_retrieved_on_target"])
 
 
+def test_backtest_evaluate_fills_the_pairs_the_stream_never_ran(uninterrupted, tmp_path, capsys):
+    """`--evaluate`: a miss whose (retrieved skill, target task) pair the stream never evaluated gets its SR
+    simulated with the stream's episodes and seed (and memoised), instead of an empty slot."""
+    import shutil
+
+    from conquer_rl.cli import main as cli
+
+    run = tmp_path / "run"
+    shutil.copytree(uninterrupted, run)
+    q = tmp_path / "queries.tsv"
+    q.write_text(f"{TASKS[0]}\ttwo robots push a long cuboid together on flat ground\n")
+    args = ["library", "backtest", "--stream", str(run), "--queries", str(q), "--json"]
+    assert cli(args) == 0
+    before = json.loads(capsys.readouterr().out)["misses"]
+    assert [m["retrieved_task"] for m in before] == [TASKS[1]] and before[0]["sr_retrieved_on_target"] is None
+    assert cli(args + ["--evaluate"]) == 0
+    after = json.loads(capsys.readouterr().out)["misses"][0]
+    s = Stream.open(run)
+    assert after["sr_retrieved_on_target"] == s.measured_sr(TASKS[1], TASKS[0]) is not None
+    assert after["sr_own"] == s.measured_sr(TASKS[0], TASKS[0]) == s.state["R_task"][0][0]
+
+
 def test_go2_stream_runs_the_gpu_streams_path_on_cpu(tmp_path, monkeypatch):
     """The canonical stream's code path with the `go2` embodiment, as the GPU stream runs it, in miniature: a base
     stage over a 1- and a 2-robot task, then a flat single-robot and a rough team stage, each with its evaluation

@@ -414,10 +414,10 @@ class Stream:
         return (f"{_content_digest(skill, SKILL_FORMAT)}|{_content_digest(self.backbone, BACKBONE_FORMAT)}|{task}|"
                 f"{physics_fingerprint(get_task(task))}|{self.cfg.eval_seed}|{self.cfg.eval_episodes}")
 
-    def measured_sr(self, source_task: str, task: str) -> float | None:
+    def measured_sr(self, source_task: str, task: str, simulate: bool = False) -> float | None:
         """The SR this stream measured for the library entry of `source_task` (its current revision, as routing
         evaluated it) on `task`, or for `task`'s own skill when the two are the same; None if it never ran that
-        evaluation (nothing is simulated here)."""
+        evaluation, unless `simulate` runs it now (with the stream's episodes and seed, memoised in `evals.json`)."""
         if source_task == task and self.skill_of(task):
             skill = Path(self.skill_of(task))
         else:
@@ -425,7 +425,11 @@ class Stream:
             if entry_id is None:
                 return None
             skill = self.routing_file(self.library.get(entry_id))
-        hit = self._evals.get(self._eval_key(str(skill), task)) if skill.is_file() else None
+        if not skill.is_file():
+            return None
+        hit = self._evals.get(self._eval_key(str(skill), task))
+        if hit is None and simulate:
+            return self.success_rate(str(skill), task)
         return None if hit is None else hit["sr"]
 
     def _task_stage(self, i: int) -> None:
