@@ -154,6 +154,9 @@ def _cmd_backtest(args) -> int:
     elif args.stream:
         from .continual.stream import Stream
 
+        from conquer_sim import quiet_warp
+
+        quiet_warp()  # --evaluate simulates: Warp's banner and load lines would break the JSON on stdout
         stream = Stream.open(args.stream, log=lambda m: print(m, file=sys.stderr))  # stdout may be the JSON
         if args.evaluate and stream.cfg.device.startswith("cuda"):
             import torch

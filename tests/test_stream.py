@@ -418,8 +418,11 @@ def test_backtest_evaluate_fills_the_pairs_the_stream_never_ran(uninterrupted, t
     assert cli(args) == 0
     before = json.loads(capsys.readouterr().out)["misses"]
     assert [m["retrieved_task"] for m in before] == [TASKS[1]] and before[0]["sr_retrieved_on_target"] is None
-    assert cli(args + ["--evaluate"]) == 0
-    after = json.loads(capsys.readouterr().out)["misses"][0]
+    # a fresh process, as a user runs it: the simulation's Warp output must not reach the JSON on stdout
+    p = subprocess.run([sys.executable, "-m", "conquer_rl.cli", *args, "--evaluate"], capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    after = json.loads(p.stdout)["misses"][0]
     s = Stream.open(run)
     assert after["sr_retrieved_on_target"] == s.measured_sr(TASKS[1], TASKS[0]) is not None
     assert after["sr_own"] == s.measured_sr(TASKS[0], TASKS[0]) == s.state["R_task"][0][0]
