@@ -152,9 +152,9 @@ def _cmd_backtest(args) -> int:
             rep = run_backtest(lib, emb, queries)
             rep.library = "<scripted rollouts of the 14 canonical tasks>"
     elif args.stream:
-        from .continual.stream import Stream
-
         from conquer_sim import quiet_warp
+
+        from .continual.stream import Stream
 
         quiet_warp()  # --evaluate simulates: Warp's banner and load lines would break the JSON on stdout
         stream = Stream.open(args.stream, log=lambda m: print(m, file=sys.stderr))  # stdout may be the JSON
