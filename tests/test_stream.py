@@ -412,6 +412,11 @@ def test_backtest_evaluate_fills_the_pairs_the_stream_never_ran(uninterrupted, t
 
     run = tmp_path / "run"
     shutil.copytree(uninterrupted, run)
+    s = Stream.open(run)  # forget the pair if another test's transfer study measured it in the shared run
+    entry = s.library.get(s.state["entry_of_task"][TASKS[1]])
+    evals = json.loads((run / "evals.json").read_text())
+    evals.pop(s._eval_key(str(s.routing_file(entry)), TASKS[0]), None)
+    (run / "evals.json").write_text(json.dumps(evals))
     q = tmp_path / "queries.tsv"
     q.write_text(f"{TASKS[0]}\ttwo robots push a long cuboid together on flat ground\n")
     args = ["library", "backtest", "--stream", str(run), "--queries", str(q), "--json"]
