@@ -427,9 +427,9 @@ class Stream:
             skill = self.routing_file(self.library.get(entry_id))
         if not skill.is_file():
             return None
-        hit = self._evals.get(self._eval_key(str(skill), task))
-        if hit is None and simulate:
+        if simulate:  # the memo when there is one, else a simulation
             return self.success_rate(str(skill), task)
+        hit = self._evals.get(self._eval_key(str(skill), task))
         return None if hit is None else hit["sr"]
 
     def _task_stage(self, i: int) -> None:
