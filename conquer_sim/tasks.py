@@ -349,6 +349,8 @@ def register(spec: TaskSpec, *, overwrite: bool = False) -> TaskSpec:
 # Named variants: the deployment recipes' 4-robot 2.10 x 1.40 x 0.50 m, 60 kg cuboid, and point-embodiment twins of
 # the canonical tasks (same scenes, one rigid body per robot) for CPU learning tests and demos.
 register(make_task(4, "cuboid", (2.10, 1.40, 0.50), 60.0, "flat", task_id="4d-cuboid-flat-deploy"))
+TWINS: dict[str, str] = {}
+"""Registered point twin id -> the canonical task it was made from (same scene and instruction)."""
 for _tid in CANONICAL_TASK_IDS:
     _base = REGISTRY[_tid]
     register(_base.replace(task_id=f"{_tid}-point", embodiment="point", canonical=False))
@@ -356,17 +358,13 @@ for _tid in CANONICAL_TASK_IDS:
     # (the CPU learning tests and the default `conquer stream`).
     register(_base.replace(task_id=f"{_tid}-point-mini", embodiment="point", canonical=False, episode_length_s=8.0,
                            target=dataclasses.replace(_base.target, radius=1.0, half_range=1.0), num_envs=64))
-
-TWIN_SUFFIXES = ("-point-mini", "-point")
+    TWINS[f"{_tid}-point"] = TWINS[f"{_tid}-point-mini"] = _tid
 
 
 def canonical_twin(task_id: str | None) -> str | None:
-    """The canonical task a registered twin was made from (`1d-cube-flat-point-mini` -> `1d-cube-flat`: the same
-    scene and instruction); any other id unchanged."""
-    for suffix in TWIN_SUFFIXES:
-        if task_id and task_id.endswith(suffix) and task_id[:-len(suffix)] in CANONICAL_TASK_IDS:
-            return task_id[:-len(suffix)]
-    return task_id
+    """The canonical task a registered twin was made from (`1d-cube-flat-point-mini` -> `1d-cube-flat`); any other
+    id unchanged."""
+    return TWINS.get(task_id, task_id)
 
 
 _VARIANT_RE = re.compile(
