@@ -11,6 +11,8 @@ Stop 17 measured the same at what it took for 2 / 1 / 0.5 cm gaps, the gap then 
 (stop 17, a 4 cm pair gap): 8.0 contacts per world, collide 0.64 ms, solver 7.61 ms. A GPU comparison of the gaps is
 `GAP=0.04 bash benchmarks/device_physics.sh 4096 1 rough TAG`; on CUDA, `--kernels 25` adds the 25 kernels with the
 most GPU time per physics step (the timed steps run without a CUDA graph, so launch gaps are not in these figures).
+`--set FIELD=VALUE ...` overrides other `SolverSettings` fields (e.g. `contacts_per_robot=12` for smaller solver
+buffers).
 """
 
 import argparse
@@ -27,10 +29,10 @@ from conquer_sim.tasks import get_task
 
 
 def profile(task: str, worlds: int, gap: float, device: str, settle: int = 50, steps: int = 100,
-            kernels: int = 0) -> dict:
+            kernels: int = 0, overrides: tuple[str, ...] = ()) -> dict:
     """`kernels` > 0 on CUDA: also the `kernels` kernels with the most GPU time (Warp's activity timing over the
     timed steps), as (name, ms per physics step, launches per physics step)."""
-    scene = build_scene(get_task(task), worlds, device=device, settings=SolverSettings(gap=gap))
+    scene = build_scene(get_task(task), worlds, device=device, settings=SolverSettings(gap=gap).overridden(overrides))
     sim = Simulator(scene, use_cuda_graph=False)
     for _ in range(settle):
         sim.step()  # control steps: the pose settles and every kernel is compiled
@@ -59,7 +61,8 @@ def profile(task: str, worlds: int, gap: float, device: str, settle: int = 50, s
     body_q = sim.view(sim.state_0.body_q)
     base = body_q[torch.as_tensor(scene.robot_base_ids, device=body_q.device)]
     height = base[..., 2] - scene.height_at(base[..., :2])
-    return {"task": task, "worlds": worlds, "gap": gap, "contacts_per_world": contacts / steps / worlds,
+    return {"task": task, "worlds": worlds, "gap": gap, "settings_overrides": list(overrides),
+            "nconmax": sim.nconmax, "njmax": sim.njmax, "contacts_per_world": contacts / steps / worlds,
             "collide_ms": 1e3 * collide_s / steps, "solver_ms": 1e3 * solver_s / steps,
             "base_height_min": float(height.min()), "base_height_max": float(height.max()), "kernels": top}
 
@@ -71,12 +74,14 @@ def main():
     ap.add_argument("--gaps", type=float, nargs="+", default=[0.04, 0.02, 0.01])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--kernels", type=int, default=0, help="CUDA: print the N kernels with the most GPU time")
+    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="other SolverSettings overrides, e.g. contacts_per_robot=12")
     ap.add_argument("--out", default=None, help="JSON file of the results")
     a = ap.parse_args()
     quiet_warp()
     device_name, results = wp.get_device(a.device).name, []
     for gap in a.gaps:
-        r = profile(a.task, a.worlds, gap, a.device, kernels=a.kernels)
+        r = profile(a.task, a.worlds, gap, a.device, kernels=a.kernels, overrides=tuple(a.set))
         results.append(r)
         print(f"gap {gap} m: {r['contacts_per_world']:.1f} contacts per world, collide {r['collide_ms']:.2f} ms, "
               f"solver {r['solver_ms']:.2f} ms per physics step; base height {r['base_height_min']:.3f}-"

@@ -8,7 +8,7 @@ first runs 20 s of simulated time with NaN / overflow / base-height checks, then
 
 `--gap` overrides the product's contact detection gap of a shape pair (`SolverSettings.gap`, 2 cm; 4 cm until stop
 18): on rough terrain a foot sphere within the gap of several height-field triangles makes a contact with each
-(`benchmarks/contact_gap_profile.py`).
+(`benchmarks/contact_gap_profile.py`). `--set FIELD=VALUE ...` overrides any other `SolverSettings` field.
 """
 
 import argparse
@@ -36,10 +36,12 @@ def main():
     p.add_argument("--seconds", type=float, default=20.0, help="checked simulated time per configuration")
     p.add_argument("--timed-steps", type=int, default=500)
     p.add_argument("--gap", type=float, default=None, help="contact detection gap (m) of a shape pair; default the product's")
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="SolverSettings overrides, e.g. contacts_per_robot=12 (recorded in each result)")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     quiet_warp()
-    settings = SolverSettings() if a.gap is None else SolverSettings(gap=a.gap)
+    settings = SolverSettings(**({} if a.gap is None else {"gap": a.gap})).overridden(a.set)
     results = []
     if a.out and os.path.exists(a.out):
         results = json.load(open(a.out))["results"]
@@ -52,6 +54,7 @@ def main():
                 rep = hold_pose(spec, n, a.seconds, a.device, settings=settings, timed_steps=a.timed_steps,
                                 log=lambda line: print("PROGRESS", line, flush=True))
                 rep["gap"] = settings.gap
+                rep["settings_overrides"] = a.set
                 rep["wall_s"] = round(time.time() - t0, 1)
                 print("RESULT", json.dumps(rep), flush=True)
                 results.append(rep)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import warp as wp
@@ -69,6 +69,18 @@ class SolverSettings:
 
     def njmax(self, num_robots: int, rough: bool) -> int:
         return self.rows_per_contact * self.nconmax(num_robots, rough) + 32 * num_robots
+
+    def overridden(self, assignments: list[str]) -> "SolverSettings":
+        """A copy with `FIELD=VALUE` assignments applied (benchmarks' `--set`), each value read as its field's type.
+        Raises ValueError for an unknown field or a malformed assignment."""
+        types = {f.name: type(getattr(self, f.name)) for f in fields(self)}
+        changes = {}
+        for item in assignments:
+            name, sep, value = item.partition("=")
+            if not sep or name not in types:
+                raise ValueError(f"expected FIELD=VALUE with FIELD one of {sorted(types)}, got {item!r}")
+            changes[name] = types[name](value)
+        return replace(self, **changes)
 
 
 @dataclass

@@ -112,3 +112,12 @@ def test_check_env_command_prints_a_report_that_parses():
     r = json.loads(out.stdout)
     assert r["task"] == "2d-cuboid-flat-point" and r["num_envs"] == 2 and r["control_steps"] == 25
     assert r["nan_resets"] == 0 and r["control_steps_per_s"] > 0
+
+
+def test_solver_settings_overrides_are_typed_and_checked():
+    s = SolverSettings().overridden(["contacts_per_robot=12", "gap=0.01", "cone=elliptic"])
+    assert (s.contacts_per_robot, s.gap, s.cone) == (12, 0.01, "elliptic")
+    assert s.njmax(3, rough=True) == 4 * (12 * 3 + 40) * 2 + 96
+    for bad in (["no_such_field=1"], ["gap"], ["iterations=ten"]):
+        with pytest.raises(ValueError):
+            SolverSettings().overridden(bad)
