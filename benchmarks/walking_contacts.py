@@ -8,7 +8,8 @@ standing robots do not show).
 Stop 18, CPU (2 cores), 2 cm pair gap, 1000 control steps: 1d-cube-rough with the 1d-cube-flat skill, 32 worlds,
 mean 13.9 and at most 35 contacts in a world (nconmax 128), 6 world-steps with the line-search limit bit, no
 buffer overflow; 3d-tri-rough with the stream's base skill, 16 worlds, mean 45.9 and at most 85 (nconmax 224), no
-bits set.
+bits set. Stop 21, with Newton's contact reduction off (the default since): 1d-cube-rough mean 17.8, at most 51
+(5 world-steps at the line-search limit); 3d-tri-rough mean 57.6, at most 96 (1); no buffer overflow.
 """
 
 import argparse

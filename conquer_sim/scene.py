@@ -41,6 +41,12 @@ class SolverSettings:
     the two shapes' own gaps, so every shape gets half of it. 2 cm covers a 4 m/s approach at 200 Hz; a foot sphere
     on a height field makes a contact with each triangle within the gap (until stop 18 every shape had the whole
     2 cm, a 4 cm pair gap: 20.8 contacts per rough world instead of 14.2, `benchmarks/contact_gap_profile.py`)."""
+    reduce_contacts: bool = False
+    """Newton's global reduction of height-field (and mesh) triangle contacts through a hash table; flat scenes have
+    none to reduce. Off since stop 21: on an H100 (3 Go2, 4096 rough worlds, `benchmarks/contact_gap_profile.py
+    --kernels 25`) the reducer's kernels took 3.7 of a physics step's 6.5 ms of GPU time, to thin 2-6 contacts per foot
+    sphere; unreduced, a rough world of 3 Go2 standing has 65.0 contacts instead of 44.9 and on CPU (64 worlds) the
+    collision half of a step takes 7.70 instead of 14.69 ms, the solver 24.5 instead of 25.2 ms."""
     contacts_per_robot: int = 24
     contacts_extra: int = 40
     """nconmax per world = contacts_per_robot * n + contacts_extra (rough terrain doubles it)."""
@@ -79,7 +85,12 @@ class SolverSettings:
             name, sep, value = item.partition("=")
             if not sep or name not in types:
                 raise ValueError(f"expected FIELD=VALUE with FIELD one of {sorted(types)}, got {item!r}")
-            changes[name] = types[name](value)
+            if types[name] is bool:
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(f"{name} takes true or false, got {value!r}")
+                changes[name] = value.lower() in ("true", "1")
+            else:
+                changes[name] = types[name](value)
         return replace(self, **changes)
 
 

@@ -53,7 +53,7 @@ class Simulator:
         opt = self.solver.mjw_model.opt
         opt.warn_overflow = int(opt.warn_overflow) & ~int(mjw.OverflowType.LS_ITERATIONS)
         self.pipeline = newton.CollisionPipeline(model, rigid_contact_max=self.solver.get_max_contact_count(),
-                                                 soft_contact_max=0)
+                                                 soft_contact_max=0, reduce_contacts=st.reduce_contacts)
         self.contacts = self.pipeline.contacts()
         self.physics_dt = spec.sim_dt / st.substeps
         self.steps_per_control = spec.decimation * st.substeps

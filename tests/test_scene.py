@@ -15,13 +15,14 @@ from conquer_sim.tasks import CANONICAL_TASK_IDS, get_task, make_task
 
 
 @pytest.mark.parametrize("task, num_envs, contacts", [
-    ("1d-cube-flat", 16, (7.5, 8.5)), ("1d-cube-rough", 16, (15.0, 19.5)), ("3d-cuboid-flat", 4, (15.5, 16.5)),
-    ("3d-tri-rough", 4, (36.0, 50.0)),
+    ("1d-cube-flat", 16, (7.5, 8.5)), ("1d-cube-rough", 16, (21.5, 26.5)), ("3d-cuboid-flat", 4, (15.5, 16.5)),
+    ("3d-tri-rough", 4, (48.0, 58.0)),
 ])
 def test_go2_holds_default_pose_for_5_s(task, num_envs, contacts):
     r = hold_pose(get_task(task), num_envs, 5.0, "cpu")
     # contacts per world: 4 feet per robot + 4 box corners on flat; on a height field a foot meets each triangle
-    # within the 2 cm pair gap (stop 18: 17.3 and 41.4 per world; the 4 cm pair gap before made 21.1 and 62.3)
+    # within the 2 cm pair gap, every one kept since stop 21 turned Newton's contact reduction off (23.9 and 53.3 per
+    # world; reduced, stop 18 had 17.3 and 41.4, and the 4 cm pair gap before it 21.1 and 62.3)
     assert contacts[0] <= r["contacts_per_world"] <= contacts[1], r
     assert r["solver_iterations_mean"] >= 1 and len(r["solver_iterations_worst_world_by_quarter"]) == 4
     assert r["nan_resets"] == 0 and r["overflow_world_steps"] == 0 and r["solver_limit_world_steps"] == 0
@@ -115,9 +116,10 @@ def test_check_env_command_prints_a_report_that_parses():
 
 
 def test_solver_settings_overrides_are_typed_and_checked():
-    s = SolverSettings().overridden(["contacts_per_robot=12", "gap=0.01", "cone=elliptic"])
-    assert (s.contacts_per_robot, s.gap, s.cone) == (12, 0.01, "elliptic")
+    s = SolverSettings().overridden(["contacts_per_robot=12", "gap=0.01", "cone=elliptic", "reduce_contacts=true"])
+    assert (s.contacts_per_robot, s.gap, s.cone, s.reduce_contacts) == (12, 0.01, "elliptic", True)
+    assert SolverSettings().overridden(["reduce_contacts=False"]).reduce_contacts is False
     assert s.njmax(3, rough=True) == 4 * (12 * 3 + 40) * 2 + 96
-    for bad in (["no_such_field=1"], ["gap"], ["iterations=ten"]):
+    for bad in (["no_such_field=1"], ["gap"], ["iterations=ten"], ["reduce_contacts=yes"]):
         with pytest.raises(ValueError):
             SolverSettings().overridden(bad)
