@@ -120,6 +120,8 @@ class Sim:
             kw = {}
             if solver_name in ("mjwarp_nc", "mjwarp_nc_il"):
                 kw["rigid_contact_max"] = self.solver.get_max_contact_count()
+            if solver_name == "mjwarp_nc_il":  # the product keeps every height-field contact (since stop 21)
+                kw["reduce_contacts"] = False
             self.pipe = newton.CollisionPipeline(model, **kw)
             self.contacts = self.pipe.contacts()
         else:
