@@ -46,7 +46,8 @@ class SolverSettings:
     none to reduce. Off since stop 21: on an H100 (3 Go2, 4096 rough worlds, `benchmarks/contact_gap_profile.py
     --kernels 25`) the reducer's kernels took 3.7 of a physics step's 6.5 ms of GPU time, to thin 2-6 contacts per foot
     sphere; unreduced, a rough world of 3 Go2 standing has 65.0 contacts instead of 44.9 and on CPU (64 worlds) the
-    collision half of a step takes 7.70 instead of 14.69 ms, the solver 24.5 instead of 25.2 ms."""
+    collision half of a step takes 7.7-7.8 instead of 13.9-14.7 ms, the solver the same within run-to-run noise
+    (24.3-25.2 ms; `benchmarks/results/contact_reduction_cpu_*.json`)."""
     contacts_per_robot: int = 24
     contacts_extra: int = 40
     """nconmax per world = contacts_per_robot * n + contacts_extra (rough terrain doubles it)."""
