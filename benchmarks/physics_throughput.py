@@ -41,7 +41,7 @@ def main():
     p.add_argument("--out", default=None)
     a = p.parse_args()
     quiet_warp()
-    settings = SolverSettings(**({} if a.gap is None else {"gap": a.gap})).overridden(a.set)
+    settings = (SolverSettings() if a.gap is None else SolverSettings(gap=a.gap)).overridden(a.set)
     results = []
     if a.out and os.path.exists(a.out):
         results = json.load(open(a.out))["results"]
