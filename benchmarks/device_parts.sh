@@ -6,8 +6,8 @@
 # (64 MiB - tree - HEADROOM, 6 MB by default for the results that one session commits into the tree): rerun this
 # script when the tree has grown (gpu_stream.sh results) or a new kernel cache came back.
 #   bash benchmarks/device_parts.sh [BLOBS]      (default .device-wheels/blobs; PART_BYTES=... fixes the size)
-# PHYSICS_ONLY=1 leaves the MiniLM embedder out (physics benchmarks need no embedder): with HEADROOM=1000000 the
-# site, kernel cache and CPU JIT fit three calls instead of four of the five that a stream needs.
+# PHYSICS_ONLY=1 leaves the MiniLM embedder out (physics benchmarks need none): with HEADROOM=1000000 the site,
+# kernel cache and CPU JIT cut into three parts, so the benchmark rides on the third call (a stream needs all five).
 # Then, back to back:  carry [".device-wheels/q1"]  bash .device-wheels/q1/stage.sh
 #                      ... each later call:  bash .device-wheels/qK/stage.sh && source /tmp/gw/env.sh && CMD
 # The site directory is installed by the part that completes it (the manifest's first blob), then the kernel cache,
