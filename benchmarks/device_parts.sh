@@ -17,13 +17,14 @@ DW="$(pwd)/.device-wheels"; BLOBS=${1:-$DW/blobs}
 tree=$(git ls-files -co --exclude-standard -z | du -cb --files0-from=- | tail -1 | cut -f1)
 PART_BYTES=${PART_BYTES:-$(( 64 * 1048576 - tree - ${HEADROOM:-6000000} ))}
 T=$(mktemp -d)
-order=(site.tar.xz warp-clang.so.xz); kinds=(site warp-clang)
+order=(site.tar.xz); kinds=(site)
 if ls "$DW"/kc/kcache.* >/dev/null 2>&1; then  # one blob of the cache's parts, installed right after the site
   cat "$DW"/kc/kcache.* > "$BLOBS/kcache.xz"
-  order=(site.tar.xz kcache.xz warp-clang.so.xz); kinds=(site kcache warp-clang)
+  order+=(kcache.xz); kinds+=(kcache)
 else
   rm -f "$BLOBS/kcache.xz"
 fi
+order+=(warp-clang.so.xz); kinds+=(warp-clang)
 [ "${PHYSICS_ONLY:-0}" = 1 ] || { order+=(minilm.tar.xz); kinds+=(tree); }
 total=0; for b in "${order[@]}"; do total=$((total + $(stat -c %s "$BLOBS/$b"))); done
 N=$(( (total + PART_BYTES - 1) / PART_BYTES )); size=$(( (total + N - 1) / N ))
