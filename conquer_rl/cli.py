@@ -111,6 +111,8 @@ def default_eval_workers(device: str, tasks: int) -> int:
 def _cmd_stream(args) -> int:
     import torch
 
+    from conquer_sim.tasks import is_point_mini
+
     from .continual.stream import METHODS, STREAMS, Stream, StreamConfig, format_table, resolve_stream
     from .mappo import MappoConfig
 
@@ -119,7 +121,7 @@ def _cmd_stream(args) -> int:
     cpu_demo = args.stream is None and device == "cpu"
     stream = args.stream or ("point-mini" if cpu_demo else "canonical14")
     tasks = resolve_stream(stream)
-    point = all(t.endswith("-point-mini") for t in tasks)
+    point = all(is_point_mini(t) for t in tasks)
     # CPU point defaults: short rollouts, a higher learning rate and small budgets, so the demo fits ~10 min
     mappo = MappoConfig(num_steps_per_env=24, learning_rate=1e-3) if point else MappoConfig()
     if args.rollout:

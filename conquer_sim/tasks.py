@@ -362,9 +362,27 @@ for _tid in CANONICAL_TASK_IDS:
 
 
 def canonical_twin(task_id: str | None) -> str | None:
-    """The canonical task a registered twin was made from (`1d-cube-flat-point-mini` -> `1d-cube-flat`); any other
-    id unchanged."""
-    return TWINS.get(task_id, task_id)
+    """The canonical task a registered twin was made from (`1d-cube-flat-point-mini` -> `1d-cube-flat`, also with an
+    episode-length suffix: `1d-cube-flat-point-mini-2s`); any other id unchanged."""
+    if task_id is None:
+        return None
+    base = without_episode_length(task_id)
+    return TWINS.get(base, base)
+
+
+_EPISODE_RE = re.compile(r"^(?P<base>.+)-(?P<seconds>[0-9]+(?:\.[0-9]+)?)s$")
+"""`<task id>-<L>s`: that task with `episode_length_s` = L (Isaac Lab's `episode_length_s` override, as an id)."""
+
+
+def without_episode_length(task_id: str) -> str:
+    """The id without an episode-length suffix (`2d-cube-rough-2.5s` -> `2d-cube-rough`)."""
+    m = _EPISODE_RE.match(task_id)
+    return m["base"] if m else task_id
+
+
+def is_point_mini(task_id: str) -> bool:
+    """A `-point-mini` twin (the CPU demo's and tests' tasks), whatever its episode length."""
+    return without_episode_length(task_id).endswith("-point-mini")
 
 
 _VARIANT_RE = re.compile(
@@ -377,11 +395,17 @@ def get_task(task_id: str) -> TaskSpec:
     """Look up a registered task, or build a parametric variant from its id.
 
     Variant ids: ``2d-cube-rough-1.2x1.2x0.8-12kg`` or ``3d-tri-flat-point`` (size and mass default to the
-    canonical task of the same shape and robot count, or to the nearest robot count that has one).
+    canonical task of the same shape and robot count, or to the nearest robot count that has one); any id with an
+    episode-length suffix ``-<L>s`` (``1d-cube-flat-point-mini-2s``) is that task with L-second episodes (a variant,
+    never canonical: the CPU stream tests use 2 s episodes, a quarter of the evaluation steps of 8 s).
     Unknown ids raise `KeyError` listing the close matches.
     """
     if task_id in REGISTRY:
         return REGISTRY[task_id]
+    timed = _EPISODE_RE.match(task_id)
+    if timed and (timed["base"] in REGISTRY or _VARIANT_RE.match(timed["base"])):
+        return get_task(timed["base"]).replace(task_id=task_id, episode_length_s=float(timed["seconds"]),
+                                               canonical=False)
     m = _VARIANT_RE.match(task_id)
     if m:
         n, shape_id, terrain = int(m["n"]), m["shape"], m["terrain"]
@@ -393,7 +417,7 @@ def get_task(task_id: str) -> TaskSpec:
     close = difflib.get_close_matches(task_id, list(REGISTRY), n=5, cutoff=0.5)
     hint = f" Close matches: {', '.join(close)}." if close else ""
     raise KeyError(f"unknown task id {task_id!r}.{hint} `conquer tasks` lists all; variant ids look like "
-                   f"'2d-cube-rough-1.2x1.2x0.8-12kg' or '3d-tri-flat-point'.")
+                   f"'2d-cube-rough-1.2x1.2x0.8-12kg', '3d-tri-flat-point' or '1d-cube-flat-10s'.")
 
 
 def _nearest_canonical(num_robots: int, shape: str) -> TaskSpec:

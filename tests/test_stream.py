@@ -20,7 +20,8 @@ from conquer_rl.mappo import MappoConfig
 from conquer_rl.skills import SKILL_FORMAT, read_artifact
 from conquer_rl.train import latest_checkpoint
 
-TASKS = ("1d-cube-flat-point-mini", "2d-cuboid-flat-point-mini")
+# 2 s episodes (the point-mini tasks' 8 s otherwise): evaluations are most of these streams' time on 2 cores
+TASKS = ("1d-cube-flat-point-mini-2s", "2d-cuboid-flat-point-mini-2s")
 ARGS = ["--stream", ",".join(TASKS), "--budget", "2", "--base-iterations", "2", "--num-envs", "8",
         "--eval-episodes", "4", "--rollout", "8", "--seed", "3"]
 

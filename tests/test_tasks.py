@@ -70,6 +70,23 @@ def test_parametric_variants():
     assert m.num_robots == 4 and m.instruction.startswith("Four robot dogs on rough terrain surround and push")
 
 
+def test_episode_length_suffix_changes_only_the_episode():
+    """`<id>-<L>s` is the task with L-second episodes (any registered or parametric id), never canonical; its
+    canonical twin and point-mini kind are those of the id it extends."""
+    from conquer_sim.tasks import canonical_twin, is_point_mini
+
+    base, short = get_task("1d-cube-flat-point-mini"), get_task("1d-cube-flat-point-mini-2s")
+    assert short.episode_length_s == 2.0 and short.max_episode_steps == 100 and base.max_episode_steps == 400
+    assert short.replace(task_id=base.task_id, episode_length_s=base.episode_length_s) == base
+    assert canonical_twin(short.task_id) == "1d-cube-flat" and is_point_mini(short.task_id)
+    assert not is_point_mini("1d-cube-flat-point-2s")
+    canon = get_task("3d-tri-rough-12.5s")
+    assert canon.episode_length_s == 12.5 and not canon.canonical and canon.object == get_task("3d-tri-rough").object
+    assert get_task("2d-cube-rough-1.2x1.2x0.8-12kg-3s").object.mass == 12
+    with pytest.raises(KeyError, match="1d-cube-flat-10s"):  # an unknown base is an unknown id
+        get_task("1d-cube-flot-2s")
+
+
 def _inside(poly, px, py):
     # the footprints are convex and counter-clockwise
     return all((x1 - x0) * (py - y0) - (y1 - y0) * (px - x0) > 0 for (x0, y0), (x1, y1) in zip(poly, poly[1:] + poly[:1]))

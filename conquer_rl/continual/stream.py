@@ -161,7 +161,9 @@ class Stream:
         self.cfg, self.out, self.log = cfg, Path(out).resolve(), log
         self.mode, self.init_rule, self.routing = METHODS[cfg.method]
         if not cfg.base_tasks:
-            cfg.base_tasks = default_base_tasks(cfg.tasks) if all(t.endswith("-point-mini") for t in cfg.tasks) \
+            from conquer_sim.tasks import is_point_mini
+
+            cfg.base_tasks = default_base_tasks(cfg.tasks) if all(is_point_mini(t) for t in cfg.tasks) \
                 else BASE_MIX
         self.state_path = self.out / "state.json"
         self.state = self._open_state()
