@@ -10,7 +10,9 @@ from conquer_rl.cli import main as cli
 from conquer_rl.mappo import MappoConfig
 from conquer_rl.train import TrainConfig, evaluate_skill, export_skill, train, wilson_interval
 
-TASK = "1d-cube-flat-point-mini"
+TASK = "1d-cube-flat-point-mini-2s"
+"""The plumbing tests' task: 2 s episodes, a quarter of the 8 s evaluation steps (the learning test keeps 8 s)."""
+LEARN_TASK = "1d-cube-flat-point-mini"
 SMALL = MappoConfig(num_steps_per_env=8, save_interval=1)
 
 
@@ -149,7 +151,7 @@ def test_adapter_mode_needs_a_backbone_and_keeps_it_frozen(small_run, tmp_path):
     _, out, _ = small_run
     with pytest.raises(ValueError, match="--backbone"):
         train(TrainConfig(tasks=(TASK,), mode="adapter", num_envs=4, iterations=1), tmp_path / "a")
-    cfg = TrainConfig(tasks=("2d-cuboid-flat-point-mini",), mode="adapter", num_envs=4, iterations=1,
+    cfg = TrainConfig(tasks=("2d-cuboid-flat-point-mini-2s",), mode="adapter", num_envs=4, iterations=1,
                       eval_episodes=2, backbone=str(out / "backbone.safetensors"),
                       init_skill=str(out / "skill.safetensors"), mappo=SMALL)
     s = train(cfg, tmp_path / "adapter")
@@ -199,12 +201,12 @@ def test_point_policy_learns_on_cpu(tmp_path):
     3e-4 / 1.0, to fit the test budget: a CPU step costs about the same for 128 or 256 worlds, so the same samples
     in half the steps. Measured gains at 80 iterations: 5.5 and 4.8 (seeds 0 and 1, 165-173 s on 2 cores; 128 x 24
     took 225 s for gains of 3.2-4.8); at 60 iterations seed 1 gained only 2.0, too thin for a 1.5 margin.)"""
-    cfg = TrainConfig(tasks=(TASK,), mode="base", num_envs=256, iterations=80, eval_episodes=32, eval_initial=True,
+    cfg = TrainConfig(tasks=(LEARN_TASK,), mode="base", num_envs=256, iterations=80, eval_episodes=32, eval_initial=True,
                       mappo=MappoConfig(num_steps_per_env=12, learning_rate=1e-3, init_std=0.5, save_interval=1000))
     s = train(cfg, tmp_path / "learn")
     before, after = s["evaluations"][0], s["evaluations"][-1]
-    r0 = before["per_task"][TASK]["mean_return"]
-    r1 = after["per_task"][TASK]["mean_return"]
+    r0 = before["per_task"][LEARN_TASK]["mean_return"]
+    r1 = after["per_task"][LEARN_TASK]["mean_return"]
     print(f"held-out return {r0:.2f} -> {r1:.2f}; SR {before['sr']:.3f} -> {after['sr']:.3f}")
     assert r1 > r0 + 1.5, (r0, r1)
 
