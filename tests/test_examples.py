@@ -30,9 +30,9 @@ def test_env_tour_prints_the_sag_token_layout():
 
 
 def test_skill_on_the_shipped_backbone_trains_evaluates_and_exports(tmp_path):
-    out = run(["bash", "examples/skill_on_shipped_backbone.sh", "1d-cube-flat-point-mini", "2", str(tmp_path / "s")],
-              EPISODES="4", ENVS="8")
-    assert out.count("1d-cube-flat-point-mini: SR ") == 2, out
+    task = "1d-cube-flat-point-mini-2s"  # 2 s episodes: the smoke test checks the steps, not the SR
+    out = run(["bash", "examples/skill_on_shipped_backbone.sh", task, "2", str(tmp_path / "s")], EPISODES="4", ENVS="8")
+    assert out.count(f"{task}: SR ") == 2, out
     assert (tmp_path / "s" / "export" / "policy.onnx").is_file() and (tmp_path / "s" / "export" / "policy.pt").is_file()
 
 
