@@ -120,13 +120,9 @@ def test_evaluation_in_a_reused_env_equals_one_in_a_fresh_env(small_run):
     evaluation gives exactly what a fresh env gives, facts included."""
     from conquer_rl.train import EvalEnvs, load_policy, run_episodes
 
-    import dataclasses
-
-    from conquer_sim.tasks import get_task
-
     _, out, _ = small_run
     policy = load_policy(str(out / "skill.safetensors"), TASK).merged_net()
-    short = dataclasses.replace(get_task(TASK), episode_length_s=1.5)  # 75 steps: time-outs end every episode
+    short = "1d-cube-flat-point-mini-1.5s"  # 75 steps: time-outs end every episode
     fresh = run_episodes(policy, short, 6, "cpu", seed=10_000, facts=True)
     envs = EvalEnvs("cpu")
     other = run_episodes(lambda x: torch.ones(x.shape[0], 3), short, 6, "cpu", seed=3, envs=envs)
