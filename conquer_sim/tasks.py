@@ -400,24 +400,31 @@ def get_task(task_id: str) -> TaskSpec:
     never canonical: the CPU stream tests use 2 s episodes, a quarter of the evaluation steps of 8 s).
     Unknown ids raise `KeyError` listing the close matches.
     """
-    if task_id in REGISTRY:
-        return REGISTRY[task_id]
+    spec = _registered_or_variant(task_id)
     timed = _EPISODE_RE.match(task_id)
-    if timed and (timed["base"] in REGISTRY or _VARIANT_RE.match(timed["base"])):
-        return get_task(timed["base"]).replace(task_id=task_id, episode_length_s=float(timed["seconds"]),
-                                               canonical=False)
-    m = _VARIANT_RE.match(task_id)
-    if m:
-        n, shape_id, terrain = int(m["n"]), m["shape"], m["terrain"]
-        shape = {"cube": "cube", "cuboid": "cuboid", "tri": "tri_prism"}[shape_id]
-        base = _nearest_canonical(n, shape)
-        size = tuple(float(v) for v in m["size"].split("x")) if m["size"] else base.object.size
-        mass = float(m["mass"]) if m["mass"] else base.object.mass
-        return make_task(n, shape, size, mass, terrain, embodiment=m["emb"] or "go2", task_id=task_id)
+    if spec is None and timed and (base := _registered_or_variant(timed["base"])) is not None:
+        spec = base.replace(task_id=task_id, episode_length_s=float(timed["seconds"]), canonical=False)
+    if spec is not None:
+        return spec
     close = difflib.get_close_matches(task_id, list(REGISTRY), n=5, cutoff=0.5)
     hint = f" Close matches: {', '.join(close)}." if close else ""
     raise KeyError(f"unknown task id {task_id!r}.{hint} `conquer tasks` lists all; variant ids look like "
                    f"'2d-cube-rough-1.2x1.2x0.8-12kg', '3d-tri-flat-point' or '1d-cube-flat-10s'.")
+
+
+def _registered_or_variant(task_id: str) -> TaskSpec | None:
+    """The registered task of that id, or the parametric variant its id spells, or None."""
+    if task_id in REGISTRY:
+        return REGISTRY[task_id]
+    m = _VARIANT_RE.match(task_id)
+    if m is None:
+        return None
+    n, shape_id, terrain = int(m["n"]), m["shape"], m["terrain"]
+    shape = {"cube": "cube", "cuboid": "cuboid", "tri": "tri_prism"}[shape_id]
+    base = _nearest_canonical(n, shape)
+    size = tuple(float(v) for v in m["size"].split("x")) if m["size"] else base.object.size
+    mass = float(m["mass"]) if m["mass"] else base.object.mass
+    return make_task(n, shape, size, mass, terrain, embodiment=m["emb"] or "go2", task_id=task_id)
 
 
 def _nearest_canonical(num_robots: int, shape: str) -> TaskSpec:
