@@ -33,7 +33,7 @@ def profile(task: str, worlds: int, gap: float, device: str, settle: int = 50, s
     """`kernels` > 0 on CUDA: also the `kernels` kernels with the most GPU time (Warp's activity timing over the
     timed steps), as (name, ms per physics step, launches per physics step)."""
     scene = build_scene(get_task(task), worlds, device=device, settings=SolverSettings(gap=gap).overridden(overrides))
-    sim = Simulator(scene, use_cuda_graph=False)
+    sim = Simulator(scene, use_graph=False)
     for _ in range(settle):
         sim.step()  # control steps: the pose settles and every kernel is compiled
     collide_s = solver_s = 0.0

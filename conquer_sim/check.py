@@ -18,7 +18,7 @@ from .tasks import TaskSpec
 
 
 def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settings: SolverSettings | None = None,
-              use_cuda_graph: bool = True, object_force: tuple[float, float] | None = None,
+              use_graph: bool = True, object_force: tuple[float, float] | None = None,
               timed_steps: int = 0, log=None) -> dict:
     """Hold the default pose (go2: PD targets = default pose; point: zero velocity) for `seconds` and measure.
 
@@ -40,7 +40,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     build_s = time.perf_counter() - t0
     say(f"scene built in {build_s:.1f} s")
     t0 = time.perf_counter()
-    sim = Simulator(scene, use_cuda_graph=use_cuda_graph, external_wrenches=object_force is not None)
+    sim = Simulator(scene, use_graph=use_graph, external_wrenches=object_force is not None)
     init_s = time.perf_counter() - t0
     say(f"solver initialised in {init_s:.1f} s")
     dev = sim.view(sim.state_0.body_q).device

@@ -1,7 +1,7 @@
 """`PushEnv`: the vectorized multi-agent push-to-goal env over the Newton worlds of a `TaskSpec`.
 
 actions (E, n, A) -> joint targets (go2: default pose + 0.25 a, in Isaac Lab's joint order) or planar velocity
-commands (point: a in [-1, 1] x `assets.POINT_MAX_SPEED`, body frame) -> decimated physics (one CUDA graph on GPU)
+commands (point: a in [-1, 1] x `assets.POINT_MAX_SPEED`, body frame) -> decimated physics (one captured graph)
 -> `PushState` -> SAG tokens, the 16 reward terms, terminations, maintained success -> auto-reset of finished worlds.
 Everything stays on the env's device as torch views of Warp arrays; the only host round trip per step is the
 action check (`check_actions=True`, a NaN/inf test that must raise; `"deferred"` counts bad actions on the device
@@ -91,7 +91,7 @@ class PushEnv:
 
     def __init__(self, spec: TaskSpec | str, num_envs: int | None = None, device: str = "cpu", seed: int = 0,
                  events: ev.EventConfig | None = None, reward_cfg: rew.RewardConfig | None = None,
-                 settings: SolverSettings | None = None, use_cuda_graph: bool = True,
+                 settings: SolverSettings | None = None, use_graph: bool = True,
                  check_actions: bool | str = True,
                  compile: bool | None = None):
         self.spec = get_task(spec) if isinstance(spec, str) else spec
@@ -106,7 +106,7 @@ class PushEnv:
         self.events = events or ev.EventConfig()
         self.check_actions = check_actions
         self.scene: Scene = build_scene(self.spec, self.num_envs, device=device, settings=settings)
-        self.sim = Simulator(self.scene, use_cuda_graph=use_cuda_graph, external_wrenches=False)
+        self.sim = Simulator(self.scene, use_graph=use_graph, external_wrenches=False)
         self.device = self.sim.view(self.sim.state_0.body_q).device
         self._closed = False
         self._init_buffers(seed)

@@ -1,5 +1,5 @@
-"""The only stepping code: Model/State/Control, Newton collision pipeline + MuJoCo-Warp, CUDA graph, per-world
-reset, overflow accounting and the NaN guard.
+"""The only stepping code: Model/State/Control, Newton collision pipeline + MuJoCo-Warp, one captured graph per
+control step (a CUDA graph on GPU, Warp's CPU capture on CPU), per-world reset, overflow accounting and the NaN guard.
 
 State tensors are zero-copy torch views of Warp arrays (`Simulator.view`): nothing crosses to the host in `step`.
 """
@@ -27,7 +27,9 @@ class Simulator:
     """Decimated physics stepping of a `Scene` with contact sensing.
 
     One `step()` advances every world by one control step (`decimation` physics steps of `sim_dt`, each split in
-    `settings.substeps` solver steps). On CUDA the whole control step is one captured CUDA graph.
+    `settings.substeps` solver steps), replayed as one captured graph (`use_graph`): a CUDA graph on GPU, Warp's
+    CPU capture on CPU, which replays the step's ~500 kernel launches from C++ with eager stepping's results bit
+    for bit (`tests/test_env.py::test_cpu_graph_steps_as_eager`).
     Sensors: robot-object contact forces (`object_contact`) and terrain contacts of every robot body
     (`terrain_contact`), both from `newton.sensors.SensorContact` over the pipeline's contacts.
     """
@@ -35,7 +37,7 @@ class Simulator:
     SOLVER_LIMIT_BITS = int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
     """Overflow bits that report an iteration limit reached (an accuracy note), not a buffer too small."""
 
-    def __init__(self, scene: Scene, use_cuda_graph: bool = True, external_wrenches: bool = False):
+    def __init__(self, scene: Scene, use_graph: bool = True, external_wrenches: bool = False):
         self.scene = scene
         spec, model, st = scene.spec, scene.model, scene.settings
         self.model = model
@@ -78,7 +80,7 @@ class Simulator:
         """World-frame wrench (fx, fy, fz, tx, ty, tz; N, N m) applied at each body's COM in every physics step,
         when the simulator was made with `external_wrenches=True` (events write it through `view`)."""
         self.graph = None
-        self._use_graph = use_cuda_graph and wp.get_device(self.device).is_cuda
+        self._use_graph = use_graph
         # torch views of the buffers read every step, made once (`wp.to_torch` is host work `torch.compile` cannot
         # trace); state A stays `state_0` after every control step, so these views stay valid
         self._body_q_t, self._body_qd_t = self.view(self.state_0.body_q), self.view(self.state_0.body_qd)
@@ -125,16 +127,16 @@ class Simulator:
         self.terrain_contact.update(self.state_0, self.contacts, observables=self.observables)
 
     def step(self):
-        """Advance all worlds by one control step."""
-        if self._use_graph:
-            if self.graph is None:
-                self._control_step()  # warm-up: compiles kernels and allocates outside the capture
-                with wp.ScopedCapture(device=self.device) as capture:
-                    self._control_step()
-                self.graph = capture.graph
-            wp.capture_launch(self.graph)
-        else:
+        """Advance all worlds by one control step (the first call captures the graph: exactly one step too)."""
+        if not self._use_graph:
             self._control_step()
+        elif self.graph is None:
+            self._control_step()  # this call's step; compiles kernels and allocates outside the capture
+            with wp.ScopedCapture(device=self.device) as capture:  # records the step without running it
+                self._control_step()
+            self.graph = capture.graph
+        else:
+            wp.capture_launch(self.graph)
 
     # ---------------------------------------------------------------------------------------------------------
     def view(self, arr: wp.array) -> torch.Tensor:

@@ -249,3 +249,28 @@ def test_reseeded_env_replays_a_fresh_env(task):
     model_f, model_r = fresh.sim.model, reused.sim.model
     for name in ("body_mass", "body_inertia", "shape_material_mu"):
         assert torch.equal(fresh.sim.view(getattr(model_f, name)), reused.sim.view(getattr(model_r, name))), name
+
+
+@pytest.mark.parametrize("task", ["3d-tri-rough-point-mini", "2d-cuboid-flat"])
+def test_cpu_graph_steps_as_eager(task):
+    """On CPU each control step is replayed from Warp's CPU capture (`Simulator.step`), as on CUDA from a CUDA
+    graph: the first step (warm-up and capture) is exactly one step, and over resets and reset events the replays
+    give eager stepping's observations, rewards and states bit for bit."""
+    from conquer_sim.mdp.events import EventConfig
+
+    events = EventConfig(friction_range=(0.6, 1.2), base_mass_offset_range=(-1.0, 2.0),
+                         object_mass_scale_range=(0.8, 1.3))
+    eager, graphed = (PushEnv(task, num_envs=3, seed=4, events=events, use_graph=g, compile=False)
+                      for g in (False, True))
+    for e in (eager, graphed):
+        e.max_episode_steps = 5  # resets (and their events) between the compared steps
+    g = torch.Generator().manual_seed(2)
+    for k in range(12):
+        a = torch.rand(3, eager.num_robots, eager.action_dim, generator=g) * 2 - 1
+        (o0, r0, te0, tr0, _), (o1, r1, te1, tr1, _) = eager.step(a), graphed.step(a)
+        for key in o0:
+            assert torch.equal(o0[key], o1[key]), (k, key)
+        assert torch.equal(r0, r1) and torch.equal(te0, te1) and torch.equal(tr0, tr1), k
+        assert torch.equal(eager.body_q, graphed.body_q), k
+    assert eager.sim.graph is None and graphed.sim.graph is not None
+    assert int(eager.episodes_done) == int(graphed.episodes_done) >= 6
