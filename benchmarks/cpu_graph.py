@@ -1,8 +1,8 @@
-"""CPU control-step time of `PushEnv` stepped eagerly (one Python Warp launch per kernel, ~500 per control step)
-and replayed from Warp's CPU capture (`Simulator.step`, the default), same task, seed and random actions, with a
-check that both give the same rewards and body states bit for bit.
+"""Control-step time of `PushEnv` stepped eagerly (one Python Warp launch per kernel, ~500 per control step) and
+replayed from a captured graph (`Simulator.step`, the default: Warp's CPU capture on CPU, a CUDA graph on GPU), same
+task, seed and random actions, with a check that both give the same rewards and body states bit for bit.
 
-    python benchmarks/cpu_graph.py --out benchmarks/results/cpu_graph.json
+    python benchmarks/cpu_graph.py --out benchmarks/results/cpu_graph.json       (--device cuda on a GPU)
 """
 
 import argparse
@@ -17,18 +17,20 @@ from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
 
 
-def run(task: str, worlds: int, steps: int, graph: bool, warmup: int = 5) -> tuple[torch.Tensor, torch.Tensor, float]:
+def run(task: str, worlds: int, steps: int, graph: bool, device: str, warmup: int = 5) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Rewards (steps, E, n) and final body states of `steps` random-action control steps; ms per step after
     `warmup` steps (the first one captures the graph)."""
-    env = PushEnv(task, num_envs=worlds, device="cpu", seed=3, use_graph=graph, compile=False)
+    env = PushEnv(task, num_envs=worlds, device=device, seed=3, use_graph=graph, compile=False)
     env.reset()
     g = torch.Generator().manual_seed(0)
     rewards, t0 = [], None
     for i in range(steps):
         if i == warmup:
             t0 = time.perf_counter()
-        a = torch.rand(worlds, env.num_robots, env.action_dim, generator=g) * 2 - 1
+        a = torch.rand(worlds, env.num_robots, env.action_dim, generator=g).to(env.device) * 2 - 1
         rewards.append(env.step(a)[1].clone())
+    if env.device.type == "cuda":
+        torch.cuda.synchronize()
     ms = (time.perf_counter() - t0) / (steps - warmup) * 1e3
     return torch.stack(rewards), env.body_q.clone(), ms
 
@@ -39,14 +41,15 @@ def main():
                                                   "1d-cube-flat", "3d-cuboid-rough"])
     p.add_argument("--worlds", type=int, default=4)
     p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--device", default="cpu")
     p.add_argument("--out")
     args = p.parse_args()
     quiet_warp()
     rows = []
     for task in args.tasks:
-        r0, q0, eager_ms = run(task, args.worlds, args.steps, graph=False)
-        r1, q1, graph_ms = run(task, args.worlds, args.steps, graph=True)
-        row = {"task": task, "worlds": args.worlds, "steps": args.steps, "eager_ms_per_step": round(eager_ms, 2),
+        r0, q0, eager_ms = run(task, args.worlds, args.steps, False, args.device)
+        r1, q1, graph_ms = run(task, args.worlds, args.steps, True, args.device)
+        row = {"task": task, "device": torch.cuda.get_device_name() if args.device == "cuda" else "cpu", "worlds": args.worlds, "steps": args.steps, "eager_ms_per_step": round(eager_ms, 2),
                "graph_ms_per_step": round(graph_ms, 2), "speedup": round(eager_ms / graph_ms, 2),
                "bit_identical": bool(torch.equal(r0, r1) and torch.equal(q0, q1))}
         print("RESULT", json.dumps(row), flush=True)
