@@ -17,7 +17,8 @@ from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
 
 
-def run(task: str, worlds: int, steps: int, graph: bool, device: str, warmup: int = 5) -> tuple[torch.Tensor, torch.Tensor, float]:
+def run(task: str, worlds: int, steps: int, graph: bool, device: str,
+        warmup: int = 5) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Rewards (steps, E, n) and final body states of `steps` random-action control steps; ms per step after
     `warmup` steps (the first one captures the graph)."""
     env = PushEnv(task, num_envs=worlds, device=device, seed=3, use_graph=graph, compile=False)
@@ -49,8 +50,10 @@ def main():
     for task in args.tasks:
         r0, q0, eager_ms = run(task, args.worlds, args.steps, False, args.device)
         r1, q1, graph_ms = run(task, args.worlds, args.steps, True, args.device)
-        row = {"task": task, "device": torch.cuda.get_device_name() if args.device == "cuda" else "cpu", "worlds": args.worlds, "steps": args.steps, "eager_ms_per_step": round(eager_ms, 2),
-               "graph_ms_per_step": round(graph_ms, 2), "speedup": round(eager_ms / graph_ms, 2),
+        card = torch.cuda.get_device_name() if args.device == "cuda" else "cpu"
+        row = {"task": task, "device": card, "worlds": args.worlds, "steps": args.steps,
+               "eager_ms_per_step": round(eager_ms, 2), "graph_ms_per_step": round(graph_ms, 2),
+               "speedup": round(eager_ms / graph_ms, 2),
                "bit_identical": bool(torch.equal(r0, r1) and torch.equal(q0, q1))}
         print("RESULT", json.dumps(row), flush=True)
         rows.append(row)

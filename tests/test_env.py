@@ -189,6 +189,20 @@ def test_first_observation_of_an_episode_carries_no_stale_contact(point_env):
     assert torch.isfinite(obs["self"]).all()
 
 
+def _step_alike(env_a, env_b, steps: int, g: torch.Generator):
+    """Step two envs with the same random actions; at every step their observations, rewards, terminations, logged
+    reward terms and body states must be equal bit for bit."""
+    for k in range(steps):
+        a = torch.rand(env_a.num_envs, env_a.num_robots, env_a.action_dim, generator=g) * 2 - 1
+        (o0, r0, te0, tr0, i0), (o1, r1, te1, tr1, i1) = env_a.step(a), env_b.step(a)
+        for key in o0:
+            assert torch.equal(o0[key], o1[key]), (k, key)
+        assert torch.equal(r0, r1) and torch.equal(te0, te1) and torch.equal(tr0, tr1), k
+        for key in i0["log"]:
+            assert torch.equal(i0["log"][key], i1["log"][key]), (k, key)
+        assert torch.equal(env_a.body_q, env_b.body_q), k
+
+
 @pytest.mark.parametrize("task", ["2d-cuboid-flat-point-mini", "1d-cube-rough-point-mini", "2d-cuboid-flat"])
 def test_compiled_step_matches_eager(task):
     """`torch.compile` of the work around the physics (the CUDA default) captures each unit whole, with no graph break,
@@ -205,15 +219,7 @@ def test_compiled_step_matches_eager(task):
     twin._observe_all = torch.compile(twin._observe, backend="eager", fullgraph=True)
     twin._start_episodes = torch.compile(twin._new_episodes, backend="eager", fullgraph=True)
     twin._record_episode_ends = torch.compile(twin._episode_bookkeeping, backend="eager", fullgraph=True)
-    g = torch.Generator().manual_seed(0)
-    for k in range(9):
-        a = torch.rand(3, envs[0].num_robots, envs[0].action_dim, generator=g) * 2 - 1
-        (obs0, r0, te0, tr0, info0), (obs1, r1, te1, tr1, info1) = envs[0].step(a), twin.step(a)
-        for key in obs0:
-            assert torch.equal(obs0[key], obs1[key]), (k, key)
-        assert torch.equal(r0, r1) and torch.equal(te0, te1) and torch.equal(tr0, tr1), k
-        for key in info0["log"]:
-            assert torch.equal(info0["log"][key], info1["log"][key]), (k, key)
+    _step_alike(envs[0], twin, 9, torch.Generator().manual_seed(0))
     assert int(envs[0].episodes_done) == int(twin.episodes_done) >= 6
     assert set(envs[0].term_names) == set(rew.WEIGHTS)
 
@@ -237,14 +243,7 @@ def test_reseeded_env_replays_a_fresh_env(task):
     obs_f = fresh._observe_all()
     for key in obs_f:
         assert torch.equal(obs_f[key], obs_r[key]), key
-    for k in range(10):
-        a = torch.rand(3, fresh.num_robots, fresh.action_dim, generator=g) * 2 - 1
-        (of, rf, tf, uf, inf), (o2, r2, t2, u2, in2) = fresh.step(a), reused.step(a)
-        for key in of:
-            assert torch.equal(of[key], o2[key]), (k, key)
-        assert torch.equal(rf, r2) and torch.equal(tf, t2) and torch.equal(uf, u2), k
-        for key in inf["log"]:
-            assert torch.equal(inf["log"][key], in2["log"][key]), (k, key)
+    _step_alike(fresh, reused, 10, g)
     assert torch.equal(fresh.object_mass, reused.object_mass)
     model_f, model_r = fresh.sim.model, reused.sim.model
     for name in ("body_mass", "body_inertia", "shape_material_mu"):
@@ -264,13 +263,6 @@ def test_cpu_graph_steps_as_eager(task):
                       for g in (False, True))
     for e in (eager, graphed):
         e.max_episode_steps = 5  # resets (and their events) between the compared steps
-    g = torch.Generator().manual_seed(2)
-    for k in range(12):
-        a = torch.rand(3, eager.num_robots, eager.action_dim, generator=g) * 2 - 1
-        (o0, r0, te0, tr0, _), (o1, r1, te1, tr1, _) = eager.step(a), graphed.step(a)
-        for key in o0:
-            assert torch.equal(o0[key], o1[key]), (k, key)
-        assert torch.equal(r0, r1) and torch.equal(te0, te1) and torch.equal(tr0, tr1), k
-        assert torch.equal(eager.body_q, graphed.body_q), k
+    _step_alike(eager, graphed, 12, torch.Generator().manual_seed(2))
     assert eager.sim.graph is None and graphed.sim.graph is not None
     assert int(eager.episodes_done) == int(graphed.episodes_done) >= 6
