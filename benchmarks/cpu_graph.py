@@ -14,6 +14,7 @@ import time
 import torch
 
 from conquer_sim import quiet_warp
+from conquer_rl.train import card_name
 from conquer_sim.env import PushEnv
 
 
@@ -46,11 +47,10 @@ def main():
     p.add_argument("--out")
     args = p.parse_args()
     quiet_warp()
-    rows = []
+    card, rows = card_name(args.device), []
     for task in args.tasks:
         r0, q0, eager_ms = run(task, args.worlds, args.steps, False, args.device)
         r1, q1, graph_ms = run(task, args.worlds, args.steps, True, args.device)
-        card = torch.cuda.get_device_name() if args.device == "cuda" else "cpu"
         row = {"task": task, "device": card, "worlds": args.worlds, "steps": args.steps,
                "eager_ms_per_step": round(eager_ms, 2), "graph_ms_per_step": round(graph_ms, 2),
                "speedup": round(eager_ms / graph_ms, 2),

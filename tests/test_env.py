@@ -8,7 +8,12 @@ import torch
 
 from conquer_sim.env import PushEnv
 from conquer_sim.mdp import rewards as rew
+from conquer_sim.mdp.events import EventConfig
 from conquer_sim.rsl import RslPushEnv
+
+RANDOM_EVENTS = EventConfig(friction_range=(0.6, 1.2), base_mass_offset_range=(-1.0, 2.0),
+                            object_mass_scale_range=(0.8, 1.3))
+"""Startup and reset events that redraw friction and masses (the same-steps tests compare envs through them)."""
 
 
 @pytest.fixture(scope="module")
@@ -229,11 +234,7 @@ def test_reseeded_env_replays_a_fresh_env(task):
     """`reseed(s)` after other episodes restarts an env exactly as one built with seed s (evaluation envs are
     reused this way, `conquer_rl.train.EvalEnvs`), startup and reset events included: every model change they make
     is absolute, so redrawing them does not accumulate."""
-    from conquer_sim.mdp.events import EventConfig
-
-    events = EventConfig(friction_range=(0.6, 1.2), base_mass_offset_range=(-1.0, 2.0),
-                         object_mass_scale_range=(0.8, 1.3))
-    fresh, reused = (PushEnv(task, num_envs=3, seed=s, events=events, compile=False) for s in (5, 6))
+    fresh, reused = (PushEnv(task, num_envs=3, seed=s, events=RANDOM_EVENTS, compile=False) for s in (5, 6))
     for e in (fresh, reused):
         e.max_episode_steps = 6  # resets (and mass redraws) inside the compared steps
     g = torch.Generator().manual_seed(1)
@@ -255,11 +256,7 @@ def test_cpu_graph_steps_as_eager(task):
     """On CPU each control step is replayed from Warp's CPU capture (`Simulator.step`), as on CUDA from a CUDA
     graph: the first step (warm-up and capture) is exactly one step, and over resets and reset events the replays
     give eager stepping's observations, rewards and states bit for bit."""
-    from conquer_sim.mdp.events import EventConfig
-
-    events = EventConfig(friction_range=(0.6, 1.2), base_mass_offset_range=(-1.0, 2.0),
-                         object_mass_scale_range=(0.8, 1.3))
-    eager, graphed = (PushEnv(task, num_envs=3, seed=4, events=events, use_graph=g, compile=False)
+    eager, graphed = (PushEnv(task, num_envs=3, seed=4, events=RANDOM_EVENTS, use_graph=g, compile=False)
                       for g in (False, True))
     for e in (eager, graphed):
         e.max_episode_steps = 5  # resets (and their events) between the compared steps
