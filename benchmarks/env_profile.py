@@ -16,6 +16,7 @@ from torch.profiler import ProfilerActivity, profile
 
 from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
+from conquer_rl.train import card_name
 from conquer_sim.tasks import make_task
 from env_throughput import TASK_FOR  # the same scenes as the env throughput benchmark
 
@@ -85,7 +86,7 @@ def main():
         env.sim.step()
     sync()
     phys = (time.perf_counter() - phys0) / a.steps
-    lines.append(f"{torch.cuda.get_device_name() if env.device.type == 'cuda' else 'cpu'}: {a.worlds} worlds x "
+    lines.append(f"{card_name(str(env.device))}: {a.worlds} worlds x "
                  f"{a.robots} robots; {'rollout' if a.policy else 'env'} step {1e3 * wall:.3f} ms (host enqueue "
                  f"{1e3 * host:.3f} ms), physics graph alone {1e3 * phys:.3f} ms")
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if env.device.type == "cuda" else [])

@@ -10,7 +10,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from conquer_rl.mappo import ConquerRunner, MappoConfig, train_cfg
-from conquer_rl.train import use_tf32
+from conquer_rl.train import card_name, use_tf32
 from learner_throughput import RolloutOnlyEnv, fill_rollout
 
 p = argparse.ArgumentParser()
@@ -33,6 +33,6 @@ for k in range(2):
         if a.device.startswith("cuda"):
             torch.cuda.synchronize()
     key = "cuda_time_total" if a.device.startswith("cuda") else "cpu_time_total"
-    print(f"card: {torch.cuda.get_device_name() if a.device.startswith('cuda') else 'cpu'}; "
+    print(f"card: {card_name(a.device)}; "
           f"{a.robots} robots, {a.worlds} worlds, one update")
     print(prof.key_averages().table(sort_by=key, row_limit=30, max_name_column_width=70))

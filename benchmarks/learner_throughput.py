@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict
 
 from conquer_rl.mappo import ConquerRunner, MappoConfig, train_cfg
-from conquer_rl.train import compile_networks, use_tf32
+from conquer_rl.train import card_name, compile_networks, use_tf32
 from conquer_sim.embodiment import EMBODIMENTS, team_dim
 from cuda_syncs import count_host_syncs
 
@@ -106,7 +106,7 @@ def main():
                    help="ConquerPPO's CUDA-graphed minibatch step (CUDA only; rsl-rl's PPO has none)")
     p.add_argument("--out", default=None)
     a = p.parse_args()
-    card = torch.cuda.get_device_name() if a.device.startswith("cuda") else "cpu"
+    card = card_name(a.device)
     use_tf32(a.device)  # as `conquer train` does
     results = []
     modes = {"on": [True], "off": [False], "both": [False, True]}
