@@ -148,8 +148,8 @@ class Simulator:
         """Reset the worlds where `world_mask` (E,) bool is true: MuJoCo's warm-start/ctrl buffers are cleared and
         the joint state is set to the model defaults, or to `joint_q` / `joint_qd` (full flat arrays whose masked
         worlds' entries are used). No host synchronisation on CUDA; on CPU, where a host check is free, a mask with
-        no world set returns at once (every kernel below is a per-world no-op then): 0.24-0.41 ms saved per control
-        step (of ~7-10 ms) for 4 point-mini worlds, where most steps reset no world."""
+        no world set returns at once (every kernel below is a per-world no-op then): 0.24-0.47 ms saved per control
+        step (of ~7-10 ms) for 4 point-mini worlds, where most steps reset no world (benchmarks/cpu_reset.py)."""
         if self.device.is_cpu and not bool(world_mask.any()):
             return
         self._world_mask_t[: self.num_envs].copy_(world_mask)
