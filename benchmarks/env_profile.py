@@ -14,9 +14,9 @@ import time
 import torch
 from torch.profiler import ProfilerActivity, profile
 
+from conquer_rl.train import card_name
 from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
-from conquer_rl.train import card_name
 from conquer_sim.tasks import make_task
 from env_throughput import TASK_FOR  # the same scenes as the env throughput benchmark
 
