@@ -7,7 +7,7 @@ forward kinematics, which an empty mask used to run too).
 
 import argparse
 import json
-import time
+import timeit
 
 import torch
 
@@ -17,15 +17,9 @@ from conquer_sim.env import PushEnv
 
 
 def ms_per_call(fn, calls: int = 500, repeats: int = 5) -> list[float]:
-    for _ in range(20):
-        fn()
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        out.append(round((time.perf_counter() - t) / calls * 1e3, 4))
-    return out
+    """ms per call of `fn`, one figure per block of `calls` calls, after a warm-up block."""
+    timeit.timeit(fn, number=20)
+    return [round(t / calls * 1e3, 4) for t in timeit.repeat(fn, number=calls, repeat=repeats)]
 
 
 def main():
@@ -39,8 +33,8 @@ def main():
     env.reset()
     sim = env.sim
     q, qd = sim._joint_q_t.clone(), sim._joint_qd_t.clone()  # reset to the current joint state
-    none, one = torch.zeros(a.worlds, dtype=torch.bool), torch.zeros(a.worlds, dtype=torch.bool)
-    one[0] = True
+    one = torch.arange(a.worlds) == 0
+    none = torch.zeros_like(one)
     row = {"task": a.task, "worlds": a.worlds, "device": card_name("cpu"),
            "empty_mask_ms": ms_per_call(lambda: sim.reset_worlds(none, joint_q=q, joint_qd=qd)),
            "one_world_ms": ms_per_call(lambda: sim.reset_worlds(one, joint_q=q, joint_qd=qd))}
