@@ -13,8 +13,8 @@ import time
 
 import torch
 
-from conquer_sim import quiet_warp
 from conquer_rl.train import card_name
+from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
 
 
