@@ -271,6 +271,32 @@ def test_worker_processes_evaluate_as_the_stream_process_does(uninterrupted, tmp
         assert (pooled[k]["sr"], pooled[k]["mean_return"]) == (v["sr"], v["mean_return"]), v
 
 
+def test_a_failing_worker_pool_falls_back_to_the_stream_process(uninterrupted, tmp_path):
+    """Workers that cannot build their envs (here: a CUDA device that does not exist) do not end the stream: its
+    evaluations run in the stream's process instead, with the serial run's results, and the pool is not used again."""
+    import shutil
+
+    from conquer_rl.continual.eval_pool import EvalPool
+
+    run = tmp_path / "broken-pool"
+    shutil.copytree(uninterrupted, run)
+    serial = json.loads((run / "evals.json").read_text())
+    (run / "evals.json").unlink()
+    cfg = Stream.open(run).cfg
+    cfg.eval_workers = 2
+    lines = []
+    s = Stream(cfg, run, log=lines.append)
+    s._pool = EvalPool(2, "cuda:99", cfg.tasks)
+    s._pool.prepare(cfg.eval_episodes, cfg.eval_seed)
+    s.evaluate_many([(str(run / v["skill"]), v["task"]) for v in serial.values()])
+    assert s._pool is None and s.cfg.eval_workers == 1
+    assert any("worker pool failed" in line for line in lines), lines
+    redone = json.loads((run / "evals.json").read_text())
+    assert redone.keys() == serial.keys()
+    for k, v in serial.items():
+        assert (redone[k]["sr"], redone[k]["mean_return"]) == (v["sr"], v["mean_return"]), v
+
+
 def test_a_stream_stopped_mid_build_does_not_wait_for_its_workers():
     """A stream ending on an error or SIGTERM stops its eval workers at once; a normal end waits for their jobs
     (here: start-up and two env builds, several seconds)."""

@@ -393,10 +393,21 @@ class Stream:
         for skill, task in pairs:
             todo.setdefault(self._eval_key(skill, task), (skill, task))
         todo = {k: v for k, v in todo.items() if k not in self._evals}
-        if self.cfg.eval_workers <= 1 or len(todo) <= 1:
-            for skill, task in todo.values():
-                self.success_rate(skill, task)
-            return
+        if self.cfg.eval_workers > 1 and len(todo) > 1:
+            try:
+                self._evaluate_pooled(todo)
+            except Exception as e:  # the pool is speed only: a worker that cannot start, build or finish must not
+                # end the stream (a GPU call lost to it costs minutes); an error of the evaluation itself recurs below
+                self.log(f"[eval] worker pool failed ({type(e).__name__}: {e}); evaluating in the stream's process "
+                         f"from now on")
+                if self._pool is not None:
+                    self._pool.close(finish=False)
+                self._pool, self.cfg.eval_workers = None, 1
+        for skill, task in todo.values():  # all of them memoised already unless the pool was not used or failed
+            self.success_rate(skill, task)
+
+    def _evaluate_pooled(self, todo: dict) -> None:
+        """`todo`'s evaluations in the `EvalPool`, each memoised as it arrives."""
         from concurrent.futures import as_completed
 
         t0 = time.perf_counter()
