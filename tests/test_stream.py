@@ -247,54 +247,52 @@ def test_a_memo_from_other_physics_is_measured_again(uninterrupted, tmp_path, mo
     assert s.success_rate(skill, TASKS[0]) == 0.5 and ran == [(skill, TASKS[0])]
 
 
-def test_worker_processes_evaluate_as_the_stream_process_does(uninterrupted, tmp_path):
-    """`eval_workers`: the run's evaluations redone in 2 worker processes (a task's evaluations in one worker, in
-    the env it built ahead, then reseeded) give the serial run's SR and mean return bit for bit; the worker count is
-    speed only, so the run reopens under another."""
+def _stream_without_evals(uninterrupted, run, log=print):
+    """A copy of the finished run in `run` with its memoised evaluations removed, reopened with 2 eval workers;
+    the stream and the removed evaluations."""
     import shutil
 
-    run = tmp_path / "pooled"
     shutil.copytree(uninterrupted, run)
     serial = json.loads((run / "evals.json").read_text())
     (run / "evals.json").unlink()
     cfg = Stream.open(run).cfg
     cfg.eval_workers = 2
-    s = Stream(cfg, run)
+    return Stream(cfg, run, log=log), serial
+
+
+def _assert_same_evaluations(run, serial):
+    redone = json.loads((run / "evals.json").read_text())
+    assert len(serial) >= 4 and redone.keys() == serial.keys()
+    for k, v in serial.items():
+        assert (redone[k]["sr"], redone[k]["mean_return"]) == (v["sr"], v["mean_return"]), v
+
+
+def test_worker_processes_evaluate_as_the_stream_process_does(uninterrupted, tmp_path):
+    """`eval_workers`: the run's evaluations redone in 2 worker processes (a task's evaluations in one worker, in
+    the env it built ahead, then reseeded) give the serial run's SR and mean return bit for bit; the worker count is
+    speed only, so the run reopens under another."""
+    s, serial = _stream_without_evals(uninterrupted, tmp_path / "pooled")
     try:
-        s._open_pool().prepare(cfg.eval_episodes, cfg.eval_seed)
-        s.evaluate_many([(str(run / v["skill"]), v["task"]) for v in serial.values()])
+        s._open_pool().prepare(s.cfg.eval_episodes, s.cfg.eval_seed)
+        s.evaluate_many([(str(s.out / v["skill"]), v["task"]) for v in serial.values()])
     finally:
         s._pool.close()
-    pooled = json.loads((run / "evals.json").read_text())
-    assert len(serial) >= 4 and pooled.keys() == serial.keys()
-    for k, v in serial.items():
-        assert (pooled[k]["sr"], pooled[k]["mean_return"]) == (v["sr"], v["mean_return"]), v
+    _assert_same_evaluations(s.out, serial)
 
 
 def test_a_failing_worker_pool_falls_back_to_the_stream_process(uninterrupted, tmp_path):
     """Workers that cannot build their envs (here: a CUDA device that does not exist) do not end the stream: its
     evaluations run in the stream's process instead, with the serial run's results, and the pool is not used again."""
-    import shutil
-
     from conquer_rl.continual.eval_pool import EvalPool
 
-    run = tmp_path / "broken-pool"
-    shutil.copytree(uninterrupted, run)
-    serial = json.loads((run / "evals.json").read_text())
-    (run / "evals.json").unlink()
-    cfg = Stream.open(run).cfg
-    cfg.eval_workers = 2
     lines = []
-    s = Stream(cfg, run, log=lines.append)
-    s._pool = EvalPool(2, "cuda:99", cfg.tasks)
-    s._pool.prepare(cfg.eval_episodes, cfg.eval_seed)
-    s.evaluate_many([(str(run / v["skill"]), v["task"]) for v in serial.values()])
+    s, serial = _stream_without_evals(uninterrupted, tmp_path / "broken-pool", log=lines.append)
+    s._pool = EvalPool(2, "cuda:99", s.cfg.tasks)
+    s._pool.prepare(s.cfg.eval_episodes, s.cfg.eval_seed)
+    s.evaluate_many([(str(s.out / v["skill"]), v["task"]) for v in serial.values()])
     assert s._pool is None and s.cfg.eval_workers == 1
     assert any("worker pool failed" in line for line in lines), lines
-    redone = json.loads((run / "evals.json").read_text())
-    assert redone.keys() == serial.keys()
-    for k, v in serial.items():
-        assert (redone[k]["sr"], redone[k]["mean_return"]) == (v["sr"], v["mean_return"]), v
+    _assert_same_evaluations(s.out, serial)
 
 
 def test_a_stream_stopped_mid_build_does_not_wait_for_its_workers():
