@@ -403,8 +403,9 @@ class Stream:
                 if self._pool is not None:
                     self._pool.close(finish=False)
                 self._pool, self.cfg.eval_workers = None, 1
-        for skill, task in todo.values():  # all of them memoised already unless the pool was not used or failed
-            self.success_rate(skill, task)
+        for key, (skill, task) in todo.items():  # what the pool did not memoise (unused or failed)
+            if key not in self._evals:
+                self.success_rate(skill, task)
 
     def _evaluate_pooled(self, todo: dict) -> None:
         """`todo`'s evaluations in the `EvalPool`, each memoised as it arrives."""
