@@ -140,7 +140,8 @@ def _cmd_stream(args) -> int:
                        base_iterations=base_iterations, base_init=base_init,
                        eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo,
                        resume_within_stage=device.startswith("cuda"),
-                       eval_workers=args.eval_workers or default_eval_workers(device, len(tasks)))
+                       eval_workers=args.eval_workers or default_eval_workers(device, len(tasks)),
+                       eval_stall_s=args.eval_stall)
     out = args.out or f"runs/stream-{stream.replace('/', '_')}-{args.method}-s{args.seed}"
     summary = Stream(cfg, out).run()
     print(format_table(summary))
@@ -242,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
     st.add_argument("--eval-workers", type=int, help="processes evaluating a row of R at once (default: 1 on CPU; "
                                                      "on a GPU one per task, up to the cores less 2)")
+    st.add_argument("--eval-stall", type=float, default=300.0,
+                    help="seconds the eval workers may go without finishing an evaluation before the stream stops "
+                         "them and evaluates in its own process (default 300)")
     st.add_argument("--rollout", type=int, help="steps per env per iteration")
     st.add_argument("--save-interval", type=int, help="iterations between checkpoints (default 50); a GPU stage "
                                                       "killed mid-way resumes from its last one")

@@ -295,6 +295,18 @@ def test_a_failing_worker_pool_falls_back_to_the_stream_process(uninterrupted, t
     _assert_same_evaluations(s.out, serial)
 
 
+def test_a_stalled_worker_pool_falls_back_to_the_stream_process(uninterrupted, tmp_path):
+    """A pool that finishes no evaluation within `eval_stall_s` (here 0.01 s: its workers are still starting) is
+    taken for hung: the stream stops it at once and evaluates in its own process, with the serial run's results."""
+    lines = []
+    s, serial = _stream_without_evals(uninterrupted, tmp_path / "stalled-pool", log=lines.append)
+    s.cfg.eval_stall_s = 0.01
+    s.evaluate_many([(str(s.out / v["skill"]), v["task"]) for v in serial.values()])
+    assert s._pool is None and s.cfg.eval_workers == 1
+    assert any("TimeoutError: no evaluation finished in 0.01 s" in line for line in lines), lines
+    _assert_same_evaluations(s.out, serial)
+
+
 def test_a_stream_stopped_mid_build_does_not_wait_for_its_workers():
     """A stream ending on an error or SIGTERM stops its eval workers at once; a normal end waits for their jobs
     (here: start-up and two env builds, several seconds)."""

@@ -113,6 +113,10 @@ class StreamConfig:
     eval_workers: int = 1
     """Worker processes for the evaluations of a row of R (`eval_pool`; 1: in the stream's process). Speed only:
     any count gives the same results, and a run resumes under another."""
+    eval_stall_s: float = 300.0
+    """Seconds the worker pool may go without finishing an evaluation (env builds and first-use kernel compiles
+    included) before the stream takes it for hung: it stops the workers and evaluates the rest in its own process.
+    Below the GPU calls' 300-600 s limits, so a hung worker costs one stall, not every later call. Speed only."""
     mappo: MappoConfig = field(default_factory=MappoConfig)
 
     def to_json(self) -> dict:
@@ -125,7 +129,7 @@ def _comparable(config: dict) -> dict:
     """A stream config as a resume compares it: without the device, the evaluation workers and the PPO settings that
     change speed, not results, and with PPO settings added after the run began read as their defaults
     (`comparable_mappo`)."""
-    c = {k: v for k, v in config.items() if k not in ("device", "eval_workers")}
+    c = {k: v for k, v in config.items() if k not in ("device", "eval_workers", "eval_stall_s")}
     c["mappo"] = comparable_mappo(c.get("mappo"))
     return c
 
@@ -396,8 +400,8 @@ class Stream:
         if self.cfg.eval_workers > 1 and len(todo) > 1:
             try:
                 self._evaluate_pooled(todo)
-            except Exception as e:  # the pool is speed only: a worker that cannot start, build or finish must not
-                # end the stream (a GPU call lost to it costs minutes); an error of the evaluation itself recurs below
+            except Exception as e:  # the pool is speed only: a worker that cannot start, build or finish, or hangs,
+                # must not end the stream (a GPU call lost to it costs minutes); an error of the evaluation itself recurs below
                 self.log(f"[eval] worker pool failed ({type(e).__name__}: {e}); evaluating in the stream's process "
                          f"from now on")
                 if self._pool is not None:
@@ -408,16 +412,22 @@ class Stream:
                 self.success_rate(skill, task)
 
     def _evaluate_pooled(self, todo: dict) -> None:
-        """`todo`'s evaluations in the `EvalPool`, each memoised as it arrives."""
-        from concurrent.futures import as_completed
+        """`todo`'s evaluations in the `EvalPool`, each memoised as it arrives; `TimeoutError` when none finishes
+        for `eval_stall_s`."""
+        from concurrent.futures import FIRST_COMPLETED, wait
 
         t0 = time.perf_counter()
         futures = {self._open_pool().submit(skill, task, self.backbone, self.cfg.eval_episodes, self.cfg.eval_seed): k
                    for k, (skill, task) in todo.items()}
-        for f in as_completed(futures):
-            r = f.result()
-            skill, task = todo[futures[f]]
-            self._remember(futures[f], skill, task, r, r["seconds"], r["build_s"])
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=self.cfg.eval_stall_s, return_when=FIRST_COMPLETED)
+            if not done:
+                raise TimeoutError(f"no evaluation finished in {self.cfg.eval_stall_s:g} s ({len(pending)} left)")
+            for f in done:
+                r = f.result()
+                skill, task = todo[futures[f]]
+                self._remember(futures[f], skill, task, r, r["seconds"], r["build_s"])
         self.log(f"[eval] {len(todo)} evaluations in {min(len(todo), self.cfg.eval_workers)} worker processes: "
                  f"{time.perf_counter() - t0:.1f} s")
 
