@@ -401,7 +401,8 @@ class Stream:
             try:
                 self._evaluate_pooled(todo)
             except Exception as e:  # the pool is speed only: a worker that cannot start, build or finish, or hangs,
-                # must not end the stream (a GPU call lost to it costs minutes); an error of the evaluation itself recurs below
+                # must not end the stream (a GPU call lost to it costs minutes); an error of the evaluation itself
+                # recurs below
                 self.log(f"[eval] worker pool failed ({type(e).__name__}: {e}); evaluating in the stream's process "
                          f"from now on")
                 if self._pool is not None:
