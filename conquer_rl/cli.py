@@ -141,7 +141,7 @@ def _cmd_stream(args) -> int:
                        eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo,
                        resume_within_stage=device.startswith("cuda"),
                        eval_workers=args.eval_workers or default_eval_workers(device, len(tasks)),
-                       eval_stall_s=args.eval_stall)
+                       eval_stall_s=args.eval_stall or StreamConfig.eval_stall_s)
     out = args.out or f"runs/stream-{stream.replace('/', '_')}-{args.method}-s{args.seed}"
     summary = Stream(cfg, out).run()
     print(format_table(summary))
@@ -243,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
     st.add_argument("--eval-workers", type=int, help="processes evaluating a row of R at once (default: 1 on CPU; "
                                                      "on a GPU one per task, up to the cores less 2)")
-    st.add_argument("--eval-stall", type=float, default=300.0,
+    st.add_argument("--eval-stall", type=float,
                     help="seconds the eval workers may go without finishing an evaluation before the stream stops "
                          "them and evaluates in its own process (default 300)")
     st.add_argument("--rollout", type=int, help="steps per env per iteration")

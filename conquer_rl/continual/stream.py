@@ -116,7 +116,8 @@ class StreamConfig:
     eval_stall_s: float = 300.0
     """Seconds the worker pool may go without finishing an evaluation (env builds and first-use kernel compiles
     included) before the stream takes it for hung: it stops the workers and evaluates the rest in its own process.
-    Below the GPU calls' 300-600 s limits, so a hung worker costs one stall, not every later call. Speed only."""
+    A hung worker then costs one stall instead of the call, where the call's limit leaves room for it (gpu_stream.sh's
+    default LIMIT is 480 s; shorter calls want a shorter stall). Speed only."""
     mappo: MappoConfig = field(default_factory=MappoConfig)
 
     def to_json(self) -> dict:
