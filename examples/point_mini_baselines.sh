@@ -5,12 +5,15 @@
 # ~2.6 h for the 21 runs (stop 19); a run already finished is read back, an interrupted one resumes.
 #   bash examples/point_mini_baselines.sh [RUNS_DIR] [REPORT_DIR]
 # BUDGET=120 sets the adapter iterations per task (README "CPU budget study": ~11 min per conquer run), METHODS and
-# SEEDS choose a subset, e.g. BUDGET=120 METHODS="conquer scratch" bash examples/point_mini_baselines.sh runs/b120
+# SEEDS choose a subset, e.g. BUDGET=120 METHODS="conquer scratch" bash examples/point_mini_baselines.sh runs/b120;
+# STREAM picks another stream, e.g. the README's 14-task routing pair (~24-28 min per run):
+#   STREAM=canonical14-point-mini METHODS="conquer random" SEEDS="0 1" bash examples/point_mini_baselines.sh runs/c14
 set -euo pipefail
 RUNS=${1:-runs/point-mini}; REPORT=${2:-$RUNS/report}
 for s in ${SEEDS:-0 1 2}; do  # seed by seed: a cut-short sweep still has every method on its finished seeds
   for m in ${METHODS:-conquer finetune ewc scratch multihead random multitask}; do
-    conquer stream --method "$m" --seed "$s" --device cpu ${BUDGET:+--budget "$BUDGET"} --out "$RUNS/$m-s$s" | tail -12
+    conquer stream --method "$m" --seed "$s" --device cpu ${BUDGET:+--budget "$BUDGET"} ${STREAM:+--stream "$STREAM"} \
+      --out "$RUNS/$m-s$s" | tail -n 24
   done
 done
 conquer report "$RUNS" --out "$REPORT"
