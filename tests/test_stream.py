@@ -71,6 +71,30 @@ def test_matrix_metrics_and_task_aware_exactness(uninterrupted):
     assert s["bwt_task_aware"] == 0.0
 
 
+def test_summary_carries_the_descriptors_and_queries_the_report_maps(uninterrupted, tmp_path):
+    """summary.json holds every library centroid c_i and every task's retrieval query q_j, so a report drawn from
+    the summary alone (the committed results keep no library) maps both."""
+    s = json.loads((uninterrupted / "summary.json").read_text())
+    lib = SkillLibrary.open(uninterrupted / "library")
+    assert set(s["descriptors"]) == {e.id for e in lib.entries()} and set(s["queries"]) == set(TASKS)
+    for e in lib.entries():
+        np.testing.assert_allclose(s["descriptors"][e.id], e.centroid, atol=1e-6)
+    # q of the second task is the query that retrieved its source: the distance the stream recorded
+    route, first = s["routes"][1], lib.entries()[0]
+    assert route["source"] == first.id
+    q = np.array(s["queries"][TASKS[1]])
+    assert q.shape == (lib.dim,) and np.linalg.norm(q - first.centroid) == pytest.approx(route["distance"], abs=1e-5)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "summary.json").write_text(json.dumps({**s, "library": None}))
+    from conquer_rl.continual.report import write_report
+
+    res = write_report([run], tmp_path / "rep")
+    assert "skill_map.png" in res["files"]
+    note = [n for n in res["notes"] if n.startswith("skill map")][0]
+    assert f"{len(s['descriptors'])} descriptors from summary.json, 2 queries" in note
+
+
 def test_eta_counts_the_stages_this_call_finished():
     """This call's mean stage time times the stages left, whatever earlier calls finished (the progress line used
     to divide by a count that fell to 1 once a resumed or long call had finished a stage)."""

@@ -188,7 +188,8 @@ def _plot_bars(path: Path, groups: dict, aggs: dict) -> None:
 
 def _vectors(p: Path, r: StreamResult) -> tuple[dict, dict, str]:
     """(descriptors, queries, where from) of one run; descriptors from summary or its `library` directory."""
-    desc = {str(k): v for k, v in (r.descriptors or {}).items()}
+    entry_task = {a["entry"]: a["task"] for a in r.extra.get("library_actions", []) if a.get("entry")}
+    desc = {f"{k} ({entry_task[k]})" if k in entry_task else str(k): v for k, v in (r.descriptors or {}).items()}
     src = "summary.json"
     if not desc and r.library:
         lib = Path(r.library)

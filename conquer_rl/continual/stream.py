@@ -600,6 +600,8 @@ class Stream:
 
     # ---- outputs -------------------------------------------------------------------------------------------------
     def write_summary(self) -> dict:
+        from ..library import INDEX
+
         st, cfg = self.state, self.cfg
         R = np.array(st["R"], dtype=float)
         b = np.array(st["b"] or [0.0] * len(cfg.tasks), dtype=float)
@@ -613,6 +615,10 @@ class Stream:
                    "routes": st["routes"],
                    "library_actions": st["library_actions"], "wall_s": st["wall_s"],
                    "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed}
+        uses_library = self.init_rule == "retrieved" or self.routing == "semantic"
+        if uses_library and (self.out / "library" / INDEX).is_file():  # the report's map of c_i and q_j
+            summary["descriptors"] = {e.id: _rounded(e.centroid) for e in self.library.entries()}
+            summary["queries"] = {t: _rounded(self.query(t)) for t in cfg.tasks}
         if cfg.method == "multitask" and st["R"]:
             m = metrics.compute_metrics(R, b, protocol="final")
             summary.update(protocol="final", final_sr=m["final_sr"], fwt=m["fwt"], bwt=m["bwt"], growth=m["growth"])
@@ -624,6 +630,11 @@ class Stream:
             summary["final_sr_task_aware"] = metrics.final_sr(Rt)
         write_json(self.out / "summary.json", summary)
         return summary
+
+
+def _rounded(v) -> list[float]:
+    """An embedding as 6-decimal floats for summary.json (enough for a map, a third of float32's text)."""
+    return [round(float(x), 6) for x in np.asarray(v).ravel()]
 
 
 def format_table(summary: dict) -> str:
