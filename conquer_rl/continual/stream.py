@@ -317,8 +317,7 @@ class Stream:
             if self._pool is not None:
                 self._pool.close(finish=False)
             raise
-        if self._pool is not None:
-            self._pool.close()
+        self.close()
         return self.write_summary()
 
     def _run_stages(self, stages: list[str], t0: float) -> None:
@@ -390,6 +389,12 @@ class Stream:
         if self._pool is None:
             self._pool = EvalPool(self.cfg.eval_workers, self.cfg.device, self.cfg.tasks)
         return self._pool
+
+    def close(self) -> None:
+        """End the evaluation worker pool, if one was opened (its workers finish what they hold)."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
 
     def evaluate_many(self, pairs) -> None:
         """Memoise the SR of every (skill file, task) pair not memoised yet, `eval_workers` at a time (`EvalPool`);
