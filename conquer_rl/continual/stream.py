@@ -638,7 +638,7 @@ class Stream:
 
 
 def _rounded(v) -> list[float]:
-    """An embedding as 6-decimal floats for summary.json (enough for a map, a third of float32's text)."""
+    """An embedding as 6-decimal floats for summary.json (plenty for the report's 2-D map)."""
     return [round(float(x), 6) for x in np.asarray(v).ravel()]
 
 
