@@ -292,7 +292,8 @@ class Stream:
         return self._library
 
     def query(self, task: str) -> np.ndarray:
-        """q^init: the pre-execution instruction of the task (describer) embedded."""
+        """q^init: the pre-execution instruction of the task (describer) embedded; the text is kept in the state
+        (`query_texts`, the latest per task), so the summary records the queries the stream used."""
         from conquer_sim.tasks import get_task
 
         from ..semantics.describer import FactsDescriber, TaskFacts, default_describer
@@ -302,6 +303,7 @@ class Stream:
         text = describer.instruction(TaskFacts.from_spec(spec), instruction=spec.instruction)
         if not text:
             text = FactsDescriber().instruction(TaskFacts.from_spec(spec), instruction=spec.instruction)
+        self.state.setdefault("query_texts", {})[task] = text
         return self.embedder.embed([text])[0]
 
     # ---- the run -------------------------------------------------------------------------------------------------
@@ -314,8 +316,7 @@ class Stream:
         try:
             self._run_stages(stages, t0)
         except BaseException:
-            if self._pool is not None:
-                self._pool.close(finish=False)
+            self.close(finish=False)
             raise
         self.close()
         return self.write_summary()
@@ -390,10 +391,10 @@ class Stream:
             self._pool = EvalPool(self.cfg.eval_workers, self.cfg.device, self.cfg.tasks)
         return self._pool
 
-    def close(self) -> None:
-        """End the evaluation worker pool, if one was opened (its workers finish what they hold)."""
+    def close(self, finish: bool = True) -> None:
+        """End the evaluation worker pool, if one was opened (`finish`: its workers finish what they hold first)."""
         if self._pool is not None:
-            self._pool.close()
+            self._pool.close(finish=finish)
             self._pool = None
 
     def evaluate_many(self, pairs) -> None:
@@ -411,9 +412,8 @@ class Stream:
                 # recurs below
                 self.log(f"[eval] worker pool failed ({type(e).__name__}: {e}); evaluating in the stream's process "
                          f"from now on")
-                if self._pool is not None:
-                    self._pool.close(finish=False)
-                self._pool, self.cfg.eval_workers = None, 1
+                self.close(finish=False)
+                self.cfg.eval_workers = 1
         for key, (skill, task) in todo.items():  # what the pool did not memoise (unused or failed)
             if key not in self._evals:
                 self.success_rate(skill, task)
@@ -623,7 +623,10 @@ class Stream:
         uses_library = self.init_rule == "retrieved" or self.routing == "semantic"
         if uses_library and (self.out / "library" / INDEX).is_file():  # the report's map of c_i and q_j
             summary["descriptors"] = {e.id: _rounded(e.centroid) for e in self.library.entries()}
-            summary["queries"] = {t: _rounded(self.query(t)) for t in cfg.tasks}
+            texts = st.get("query_texts", {})
+            tasks = [t for t in cfg.tasks if t in texts]
+            if tasks:  # one batch of the recorded texts: no describer (VLM) call here
+                summary["queries"] = dict(zip(tasks, map(_rounded, self.embedder.embed([texts[t] for t in tasks]))))
         if cfg.method == "multitask" and st["R"]:
             m = metrics.compute_metrics(R, b, protocol="final")
             summary.update(protocol="final", final_sr=m["final_sr"], fwt=m["fwt"], bwt=m["bwt"], growth=m["growth"])
