@@ -79,9 +79,22 @@ def use_tf32(device: str) -> None:
 
 
 def write_json(path: Path, data) -> None:
+    """Write `data` as JSON through a temporary file and a rename (readers never see half a file)."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
+    tmp.write_text(json_text(data) + "\n")
     os.replace(tmp, path)
+
+
+def json_text(obj, level: int = 0) -> str:
+    """JSON indented by two spaces per level, except that a list of numbers (a row of R, an embedding) stays on one
+    line, so a 14-task summary reads as a matrix instead of ~10k lines of one float each."""
+    pad, end = "  " * (level + 1), "\n" + "  " * level
+    if isinstance(obj, dict) and obj:
+        items = (f"{pad}{json.dumps(str(k))}: {json_text(v, level + 1)}" for k, v in obj.items())
+        return "{\n" + ",\n".join(items) + end + "}"
+    if isinstance(obj, (list, tuple)) and obj and not all(v is None or isinstance(v, (int, float)) for v in obj):
+        return "[\n" + ",\n".join(pad + json_text(v, level + 1) for v in obj) + end + "]"
+    return json.dumps(obj)
 
 
 def _checkpoints(out: Path) -> list[Path]:

@@ -244,3 +244,15 @@ def test_pca_2d():
     Y = pca_2d(X)
     assert Y.shape == (4, 2)
     assert np.allclose(np.abs(Y[:, 0]), [1, 1, 0, 0]) and np.allclose(np.abs(Y[:, 1]), [0, 0, 0.1, 0.1])
+
+
+def test_result_json_keeps_number_lists_on_one_line(tmp_path):
+    from conquer_rl.train import write_json
+
+    data = {"R": [[0.5, 1.0], [0.25, None]], "queries": {"t0": [0.1, -2e-07, 3]}, "task_ids": ["a", "b"], "e": []}
+    write_json(tmp_path / "s.json", data)
+    text = (tmp_path / "s.json").read_text()
+    assert json.loads(text) == data
+    assert '    [0.5, 1.0],\n    [0.25, null]\n' in text  # R reads as a matrix, one row per line
+    assert '"t0": [0.1, -2e-07, 3]' in text
+    assert '"task_ids": [\n    "a",\n    "b"\n  ]' in text and not (tmp_path / "s.json.tmp").exists()
