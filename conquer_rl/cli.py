@@ -108,15 +108,15 @@ def default_eval_workers(device: str, tasks: int) -> int:
     return 1 if device == "cpu" else max(1, min(tasks, (os.cpu_count() or 2) - 2))
 
 
-def _cmd_stream(args) -> int:
+def stream_config(args):
+    """The StreamConfig that `conquer stream ARGS` runs (the defaults below depend on the device and the stream)."""
     import torch
 
     from conquer_sim.tasks import is_point_mini
 
-    from .continual.stream import METHODS, STREAMS, Stream, StreamConfig, format_table, resolve_stream
+    from .continual.stream import StreamConfig, resolve_stream
     from .mappo import MappoConfig
 
-    quiet_warp()
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     cpu_demo = args.stream is None and device == "cpu"
     stream = args.stream or ("point-mini" if cpu_demo else "canonical14")
@@ -142,7 +142,15 @@ def _cmd_stream(args) -> int:
                        resume_within_stage=device.startswith("cuda"),
                        eval_workers=args.eval_workers or default_eval_workers(device, len(tasks)),
                        eval_stall_s=args.eval_stall or StreamConfig.eval_stall_s)
-    out = args.out or f"runs/stream-{stream.replace('/', '_')}-{args.method}-s{args.seed}"
+    return cfg
+
+
+def _cmd_stream(args) -> int:
+    from .continual.stream import Stream, format_table
+
+    quiet_warp()
+    cfg = stream_config(args)
+    out = args.out or f"runs/stream-{cfg.stream.replace('/', '_')}-{args.method}-s{args.seed}"
     summary = Stream(cfg, out).run()
     print(format_table(summary))
     print(f"\nsummary: {out}/summary.json   library: {out}/library   report: conquer report {out}")

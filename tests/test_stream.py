@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -183,6 +184,27 @@ def test_a_run_begun_before_a_speed_only_setting_existed_resumes(uninterrupted, 
     cfg.mappo = cfg.mappo.replace(clip_param=0.3)
     with pytest.raises(ValueError, match="another config"):
         Stream(cfg, run)
+
+
+GPU_STREAM = Path(__file__).resolve().parents[1] / "results/gpu/canonical14-conquer-s0"
+GPU_STREAM_ARGS = ("stream --device cuda --stream canonical14 --method conquer --seed 0 --base-init "
+                   "results/gpu/1d-cube-flat-base-s0/backbone.safetensors --base-iterations 300 --save-interval 25 "
+                   "--eval-stall 150")  # docs/gpu_stream_log.md's resume command (benchmarks/gpu_stream.sh adds --device)
+
+
+def test_the_committed_gpu_stream_resumes_with_its_documented_command(tmp_path):
+    """A change to `conquer stream`'s defaults must not turn the committed canonical-14 Go2 stream (hours of GPU) into
+    'another config' on the next device call: the documented command resumes it; another budget still refuses."""
+    from conquer_rl.cli import build_parser, stream_config
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "state.json").write_bytes((GPU_STREAM / "state.json").read_bytes())
+    args = GPU_STREAM_ARGS.split()
+    s = Stream(stream_config(build_parser().parse_args(args)), tmp_path / "run", log=lambda *_: None)
+    assert s.state == json.loads((GPU_STREAM / "state.json").read_text())  # opened as it is, not begun afresh
+    assert s.cfg.base_tasks == ("1d-cube-flat", "2d-cuboid-flat", "3d-cuboid-flat")
+    with pytest.raises(ValueError, match="budget was 500, now 400"):
+        Stream(stream_config(build_parser().parse_args(args + ["--budget", "400"])), tmp_path / "run")
 
 
 def test_finetune_is_measured(tmp_path):
