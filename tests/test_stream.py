@@ -187,9 +187,10 @@ def test_a_run_begun_before_a_speed_only_setting_existed_resumes(uninterrupted, 
 
 
 GPU_STREAM = Path(__file__).resolve().parents[1] / "results/gpu/canonical14-conquer-s0"
+# the resume command of docs/gpu_stream_log.md, with the `--device cuda` that benchmarks/gpu_stream.sh adds
 GPU_STREAM_ARGS = ("stream --device cuda --stream canonical14 --method conquer --seed 0 --base-init "
                    "results/gpu/1d-cube-flat-base-s0/backbone.safetensors --base-iterations 300 --save-interval 25 "
-                   "--eval-stall 150")  # docs/gpu_stream_log.md's resume command (benchmarks/gpu_stream.sh adds --device)
+                   "--eval-stall 150")
 
 
 def test_the_committed_gpu_stream_resumes_with_its_documented_command(tmp_path):
