@@ -187,7 +187,7 @@ def test_a_run_begun_before_a_speed_only_setting_existed_resumes(uninterrupted, 
 
 
 GPU_STREAM = Path(__file__).resolve().parents[1] / "results/gpu/canonical14-conquer-s0"
-# the resume command of docs/gpu_stream_log.md, with the `--device cuda` that benchmarks/gpu_stream.sh adds
+# the README's resume command (GPU stream), with the `--device cuda` that benchmarks/gpu_stream.sh adds
 GPU_STREAM_ARGS = ("stream --device cuda --stream canonical14 --method conquer --seed 0 --base-init "
                    "results/gpu/1d-cube-flat-base-s0/backbone.safetensors --base-iterations 300 --save-interval 25 "
                    "--eval-stall 150")
