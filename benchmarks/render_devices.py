@@ -25,7 +25,6 @@ def main() -> None:
     ap.add_argument("--out", required=True, help="directory for the PNGs and render_devices.json")
     a = ap.parse_args()
 
-    import torch
     from PIL import Image
 
     from conquer_sim import quiet_warp, render
@@ -44,10 +43,8 @@ def main() -> None:
         t0 = time.perf_counter()
         render.render_views(env, 0, a.width, a.height)
         first = time.perf_counter() - t0
-        if dev.startswith("cuda"):
-            torch.cuda.synchronize()
         t0 = time.perf_counter()
-        imgs = render.render_views(env, 0, a.width, a.height)  # numpy arrays: the copy back synchronises
+        imgs = render.render_views(env, 0, a.width, a.height)  # numpy arrays: each render ends synchronised
         again = time.perf_counter() - t0
         images[dev] = imgs
         for view, img in imgs.items():

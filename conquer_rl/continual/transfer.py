@@ -17,16 +17,16 @@ def leave_one_out(stream_dir, top_k: int = 3, log=print) -> dict:
     st = stream.state
     own = st.get("entry_of_task", {})
     lib = stream.library
-    ranked = {task: [(e, d) for e, d in lib.rank(stream.query(task)) if e.id != own[task]]
+    ranked = {task: [(e, d, str(stream.routing_file(e))) for e, d in lib.rank(stream.query(task)) if e.id != own[task]]
               for task in stream.cfg.tasks if task in own}
     try:  # every candidate evaluated first, together: the stream's worker pool where it has one (GPU)
-        stream.evaluate_many([(str(stream.routing_file(e)), task) for task, cands in ranked.items() for e, _ in cands])
+        stream.evaluate_many([(path, task) for task, cands in ranked.items() for _, _, path in cands])
     finally:
         stream.close()
     targets = []
     for task, cands in ranked.items():
-        rows = [{"entry": e.id, "source_task": e.task_id, "distance": float(d),
-                 "sr": stream.success_rate(str(stream.routing_file(e)), task)} for e, d in cands]
+        rows = [{"entry": e.id, "source_task": e.task_id, "distance": float(d), "sr": stream.success_rate(path, task)}
+                for e, d, path in cands]
         top, rest = rows[:top_k], rows[top_k:]
         mean = (lambda rs: sum(r["sr"] for r in rs) / len(rs) if rs else None)
         targets.append({"task": task, "candidates": rows, "top_k_mean_sr": mean(top), "rest_mean_sr": mean(rest)})
