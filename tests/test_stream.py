@@ -72,6 +72,23 @@ def test_matrix_metrics_and_task_aware_exactness(uninterrupted):
     assert s["bwt_task_aware"] == 0.0
 
 
+def test_summary_records_the_entry_each_row_routes_to(uninterrupted):
+    """`eval_routes` names, per row, the library entry each task's R entry used; where it is the task's own entry
+    the routed SR equals the task-aware SR, and where it is another entry its SR is that entry's skill on the task."""
+    s = json.loads((uninterrupted / "summary.json").read_text())
+    lib = SkillLibrary.open(uninterrupted / "library")
+    ids, own = {e.id for e in lib.entries()}, s["entry_of_task"]
+    assert len(ids) == 2  # one entry per task (the gate keeps these two apart), so "own" is unambiguous
+    assert set(s["eval_routes"]) == {"0", "1"} and set(own) == set(TASKS) and set(own.values()) <= ids
+    for i, row in s["eval_routes"].items():
+        assert len(row) == len(TASKS) and set(row) <= ids  # conquer routes every task to some entry
+        for j, (t, e) in enumerate(zip(TASKS, row)):
+            if e == own.get(t) and j <= int(i):
+                assert s["R"][int(i)][j] == s["R_task_aware"][int(i)][j]
+    hits = sum(e == own[t] for t, e in zip(TASKS, s["eval_routes"]["1"]))
+    assert f"last row's routing: {hits} of 2 tasks to their own skill's library entry" in format_table(s)
+
+
 def test_summary_carries_the_descriptors_and_queries_the_report_maps(uninterrupted, tmp_path):
     """summary.json holds every library centroid c_i and every task's retrieval query q_j, so a report drawn from
     the summary alone (the committed results keep no library) maps both."""

@@ -535,20 +535,25 @@ class Stream:
         evaluations are planned first and run together (`evaluate_many`), then read from the memo."""
         rng = random.Random(self.cfg.seed * 1000 + i)
         plan = []  # per task: (skill of the task-aware entry or None, skill the method routes to or None: the same)
+        entry_ids = []  # per task: the library entry the method's row uses (None: backbone or the shared policy)
         for j, t in enumerate(self.cfg.tasks):
             own = self.skill_of(t)
             if self.routing == "shared":
                 plan.append((None if j == i else self.skill_of(self.cfg.tasks[i]), None))
+                entry_ids.append(None)
                 continue
             task_skill = own if own and j != i else None
             routed = None
+            entry_id = self.state["entry_of_task"].get(t) if own else None
             if self.routing != "task":
                 entries = self.library.entries()
                 entry = rng.choice(entries) if self.routing == "random" else self.library.retrieve(self.query(t))[0]
-                same = own is not None and entry.id == self.state["entry_of_task"].get(t)
+                same = own is not None and entry.id == entry_id
                 if not (same and entry.metadata.get("task_id") == t):
                     routed = str(self.routing_file(entry))
+                entry_id = entry.id
             plan.append((task_skill, routed))
+            entry_ids.append(entry_id)
         self.evaluate_many([(s, t) for t, p in zip(self.cfg.tasks, plan) for s in p if s is not None])
         row, row_task, ret_task = [], [], []
         for j, (t, (task_skill, routed)) in enumerate(zip(self.cfg.tasks, plan)):
@@ -566,6 +571,7 @@ class Stream:
         self.state["R"].append(row)
         self.state["R_task"].append(row_task)
         self.state.setdefault("return_task", []).append(ret_task)
+        self.state.setdefault("eval_routes", {})[str(i)] = entry_ids
 
     # ---- baselines needing their own training loop ---------------------------------------------------------------
     def _ewc_penalty(self):
@@ -617,7 +623,8 @@ class Stream:
                    "return_task_aware": st.get("return_task", []),
                    "b": st["b"], "stages_done": len(st["R"]), "base_tasks": list(cfg.base_tasks),
                    "base_iterations": cfg.base_iterations, "base_init": cfg.base_init, "library": "library",
-                   "routes": st["routes"],
+                   "routes": st["routes"], "eval_routes": st.get("eval_routes", {}),
+                   "entry_of_task": st.get("entry_of_task", {}),
                    "library_actions": st["library_actions"], "wall_s": st["wall_s"],
                    "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed}
         uses_library = self.init_rule == "retrieved" or self.routing == "semantic"
@@ -664,4 +671,9 @@ def format_table(summary: dict) -> str:
         lines += ["", f"Final SR {100 * summary['final_sr']:.1f}%   FWT {pct('fwt')}   BWT {pct('bwt')}"
                   + ("   (one jointly trained policy: no stage order, so no FWT or BWT)" if joint
                      else f"   (task-aware BWT {pct('bwt_task_aware')})")]
+    last = summary.get("eval_routes", {}).get(str(len(summary["R"]) - 1))
+    if last and any(last):
+        own = summary.get("entry_of_task", {})
+        hits = sum(e is not None and e == own.get(t) for t, e in zip(tasks, last))
+        lines.append(f"last row's routing: {hits} of {len(tasks)} tasks to their own skill's library entry")
     return "\n".join(lines)
