@@ -181,6 +181,30 @@ def test_report_tables_and_figures(tmp_path):
     assert json.loads((tmp_path / "rep" / "report.json").read_text())["methods"]["finetune"]["bwt"]["mean"] == -0.5
 
 
+def test_report_pairs_each_method_with_conquer_on_shared_seeds(tmp_path):
+    """Conquer's Final SR minus the method's per shared seed, with a paired t-test checked by hand; fine-tune, which
+    shares one seed only, gets no row; random's seed 2 (no Conquer run) is left out of its pairs."""
+    dirs = _write_runs(tmp_path / "runs", descriptors=False)
+    for seed, last in ((0, [0.6, 0.9, 0.9]), (1, [0.8, 0.8, 0.8]), (2, [0.0, 0.0, 0.0])):  # final 0.8, 0.8, 0.0
+        d = tmp_path / "runs" / f"random_s{seed}"
+        d.mkdir()
+        R = [row[:] for row in RUNS[("conquer", 0)][:2]] + [last]
+        s = {"stream": "toy3", "method": "random", "seed": seed, "budget": 20, "task_ids": TASKS3, "R": R, "b": B3}
+        (d / "summary.json").write_text(json.dumps(StreamResult.from_dict(s).with_metrics().to_dict()))
+        dirs.append(d)
+    res = write_report(dirs, tmp_path / "rep")
+    assert set(res["paired"]) == {"random"}
+    pr = res["paired"]["random"]
+    # margins 0.9 - 0.8 and 1.0 - 0.8: mean 0.15, std 0.1/sqrt(2); t = 0.15 / (std / sqrt(2)) = 3 on 1 d.o.f., whose
+    # two-sided p is 1 - 2 arctan(3) / pi (the Cauchy CDF)
+    assert pr["seeds"] == [0, 1] and pr["margins"] == pytest.approx([0.1, 0.2])
+    assert pr["mean"] == pytest.approx(0.15) and pr["std"] == pytest.approx(0.1 / math.sqrt(2))
+    assert pr["t"] == pytest.approx(3.0) and pr["p"] == pytest.approx(1 - 2 * math.atan(3) / math.pi)
+    md = (tmp_path / "rep" / "paired.md").read_text()
+    assert "| Random | 0 1 | +10.0 +20.0 | 15.0 ± 7.1 | 3.00 | 0.205 |" in md
+    assert "Fine-tune" not in md and md in (tmp_path / "rep" / "report.md").read_text()
+
+
 def test_report_without_descriptors_and_from_a_parent_dir(tmp_path):
     _write_runs(tmp_path / "runs", descriptors=False)
     (tmp_path / "runs" / "conquer_s0" / "stage_01").mkdir()

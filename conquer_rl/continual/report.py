@@ -4,6 +4,8 @@ Reads each run's summary.json (schema: `metrics.StreamResult`), recomputes Final
 b, groups runs by method (several seeds -> mean +- sample std, ddof=1) and writes into ``out_dir``:
 
     main_results.md / .csv        Final SR, FWT, BWT per method (percent)
+    paired.md / .csv              Conquer's Final SR minus each other method's on their shared seeds: per-seed
+                                  margins, mean +- sample std and a paired t-test (only with >= 2 shared seeds)
     per_task_final_sr.md / .csv   rows = tasks, columns = methods (+ Backbone b), last row = mean (percent)
     growth_curves.png             G_i (all-task mean SR after stage i) per method, +-1 std band
     final_sr_bar.png              Final SR per method with 1-std error bars
@@ -244,6 +246,37 @@ def _plot_map(path: Path, desc: dict, queries: dict, title: str) -> None:
 # the report
 # ------------------------------------------------------------------------------------------------------------
 
+REFERENCE = "conquer"
+"""The method every other one is compared with, seed by seed, in paired.md."""
+
+
+def paired_margins(groups: dict[str, list[tuple[Path, StreamResult]]]) -> dict[str, dict]:
+    """Per method (label) other than Conquer: Conquer's Final SR minus the method's on each seed both finished
+    (the Conquer group of the same budget when there are several), their mean +- sample std and a paired t-test
+    (scipy's `ttest_rel`; t and p are None when the margins are all equal). Methods sharing fewer than 2 seeds with
+    Conquer are left out."""
+    from scipy.stats import ttest_rel
+
+    refs = [lb for lb in groups if lb == REFERENCE or lb.startswith(REFERENCE + "@")]
+    out: dict[str, dict] = {}
+    for label, members in groups.items():
+        if label in refs or not refs:
+            continue
+        budget = members[0][1].budget
+        ref = next((lb for lb in refs if groups[lb][0][1].budget == budget), refs[0])
+        mine = {r.seed: r.final_sr for _, r in members if r.finished}
+        theirs = {r.seed: r.final_sr for _, r in groups[ref] if r.finished}
+        seeds = sorted(set(mine) & set(theirs))
+        if len(seeds) < 2:
+            continue
+        a, b = np.array([theirs[s] for s in seeds]), np.array([mine[s] for s in seeds])
+        d = a - b
+        t, p = (None, None) if np.ptp(d) == 0 else map(float, ttest_rel(a, b))
+        out[label] = {"reference": ref, "seeds": seeds, "margins": [float(x) for x in d], "mean": float(d.mean()),
+                      "std": float(d.std(ddof=1)), "n": len(seeds), "t": t, "p": p}
+    return out
+
+
 def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     """Write the tables (Markdown + CSV) and figures (PNG) of the runs in ``run_dirs`` into ``out_dir``.
 
@@ -322,6 +355,23 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     files["main_results.md"] = str(out / "main_results.md")
     files["main_results.csv"] = str(out / "main_results.csv")
 
+    # paired comparison with Conquer -----------------------------------------------------------------------
+    paired = paired_margins(groups)
+    if paired:
+        hdr = ["Method", "Shared seeds", "Margins (pp)", "Mean ± std (pp)", "t", "p (two-sided)"]
+        md_rows = [[_name(lb), " ".join(map(str, a["seeds"])), " ".join(f"{100 * m:+.1f}" for m in a["margins"]),
+                    _pm(a), DASH if a["t"] is None else f"{a['t']:.2f}", DASH if a["p"] is None else f"{a['p']:.3f}"]
+                   for lb, a in paired.items()]
+        paired_md = (f"{_name(REFERENCE)}'s Final SR minus each method's, paired over the seeds both ran "
+                     "(percentage points; t-test on the per-seed margins, n - 1 degrees of freedom).\n\n"
+                     + _md_table(hdr, md_rows))
+        (out / "paired.md").write_text(paired_md)
+        _write_csv(out / "paired.csv", ["method", "seeds", "margins", "mean", "std", "t", "p"],
+                   [[lb, " ".join(map(str, a["seeds"])), " ".join(_csv_num(m) for m in a["margins"]),
+                     _csv_num(a["mean"]), _csv_num(a["std"]), "" if a["t"] is None else f"{a['t']:.4f}",
+                     "" if a["p"] is None else f"{a['p']:.4f}"] for lb, a in paired.items()])
+        files["paired.md"], files["paired.csv"] = str(out / "paired.md"), str(out / "paired.csv")
+
     # per-task final SR ----------------------------------------------------------------------------------
     cols = list(aggs)
     hdr = ["Task"] + [f"{_name(c)} (%)" for c in cols] + (["Backbone (%)"] if backbone else [])
@@ -391,8 +441,8 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     notes.append(map_note)
 
     # one page + json ------------------------------------------------------------------------------------
-    page = [f"# Report: stream `{stream}`\n", main_md, "![Final SR](final_sr_bar.png)\n", per_md,
-            "![Growth curves](growth_curves.png)\n"]
+    page = [f"# Report: stream `{stream}`\n", main_md, *([paired_md] if paired else []),
+            "![Final SR](final_sr_bar.png)\n", per_md, "![Growth curves](growth_curves.png)\n"]
     if "skill_map.png" in files:
         page.append("![Skill descriptors and queries](skill_map.png)\n")
     page.append("## Notes\n\n" + "\n".join(f"- {n}" for n in notes) + "\n")
@@ -400,7 +450,7 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
                 + "\n")
     (out / "report.md").write_text("\n".join(page))
     files["report.md"] = str(out / "report.md")
-    result = {"stream": stream, "task_ids": task_ids, "backbone": backbone, "methods": aggs,
+    result = {"stream": stream, "task_ids": task_ids, "backbone": backbone, "methods": aggs, "paired": paired,
               "files": files, "notes": notes}
     files["report.json"] = str(out / "report.json")
     (out / "report.json").write_text(json.dumps(result, indent=1, allow_nan=False))
