@@ -15,7 +15,8 @@ from pathlib import Path
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "report", help="main-results and per-task tables, growth curves, bar chart and skill map of stream runs",
-        description="Markdown + CSV tables (Final SR, FWT, BWT per method; per-task final SR) and PNG figures "
+        description="Markdown + CSV tables (Final SR, FWT, BWT per method; Conquer paired with each method over "
+                    "shared seeds, with a paired t-test; per-task final SR) and PNG figures "
                     "(growth curves, final-SR bars, 2-D PCA map of skill descriptors and queries) of one or more "
                     "`conquer stream` runs. Runs of one method are aggregated over seeds (mean ± sample std).")
     p.add_argument("dirs", nargs="+", metavar="DIR",
@@ -34,6 +35,8 @@ def run(args) -> int:
         print(json.dumps(res, indent=1))
         return 0
     print(Path(res["files"]["main_results.md"]).read_text())
+    if "paired.md" in res["files"]:
+        print(Path(res["files"]["paired.md"]).read_text())
     print(Path(res["files"]["per_task_final_sr.md"]).read_text())
     for n in res["notes"]:
         print(f"note: {n}")
