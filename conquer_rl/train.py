@@ -87,14 +87,21 @@ def write_json(path: Path, data) -> None:
 
 def json_text(obj, level: int = 0) -> str:
     """JSON indented by two spaces per level, except that a list of numbers (a row of R, an embedding) stays on one
-    line, so a 14-task summary reads as a matrix instead of ~10k lines of one float each."""
+    line, so a 14-task summary reads as a matrix instead of ~10k lines of one float each; so does a list of other
+    scalars (a row of entry ids) that fits in 160 characters."""
     pad, end = "  " * (level + 1), "\n" + "  " * level
     if isinstance(obj, dict) and obj:
         items = (f"{pad}{json.dumps(str(k))}: {json_text(v, level + 1)}" for k, v in obj.items())
         return "{\n" + ",\n".join(items) + end + "}"
-    if isinstance(obj, (list, tuple)) and obj and not all(v is None or isinstance(v, (int, float)) for v in obj):
+    if isinstance(obj, (list, tuple)) and obj and not _one_line(obj):
         return "[\n" + ",\n".join(pad + json_text(v, level + 1) for v in obj) + end + "]"
     return json.dumps(obj)
+
+
+def _one_line(items) -> bool:
+    if all(v is None or isinstance(v, (int, float)) for v in items):
+        return True
+    return all(v is None or isinstance(v, (str, bool, int, float)) for v in items) and len(json.dumps(items)) <= 160
 
 
 def _checkpoints(out: Path) -> list[Path]:

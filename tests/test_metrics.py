@@ -273,10 +273,12 @@ def test_pca_2d():
 def test_result_json_keeps_number_lists_on_one_line(tmp_path):
     from conquer_rl.train import write_json
 
-    data = {"R": [[0.5, 1.0], [0.25, None]], "queries": {"t0": [0.1, -2e-07, 3]}, "task_ids": ["a", "b"], "e": []}
+    long_ids = [f"task-{k:02d}-with-a-long-name" for k in range(6)]  # 186 characters as one line
+    data = {"R": [[0.5, 1.0], [0.25, None]], "queries": {"t0": [0.1, -2e-07, 3]}, "task_ids": long_ids,
+            "eval_routes": {"0": ["s0001", None]}, "e": []}
     write_json(tmp_path / "s.json", data)
     text = (tmp_path / "s.json").read_text()
     assert json.loads(text) == data
     assert '    [0.5, 1.0],\n    [0.25, null]\n' in text  # R reads as a matrix, one row per line
-    assert '"t0": [0.1, -2e-07, 3]' in text
-    assert '"task_ids": [\n    "a",\n    "b"\n  ]' in text and not (tmp_path / "s.json.tmp").exists()
+    assert '"t0": [0.1, -2e-07, 3]' in text and '"0": ["s0001", null]' in text  # a short row of ids: one line
+    assert '"task_ids": [\n    "task-00-with-a-long-name",\n' in text and not (tmp_path / "s.json.tmp").exists()
