@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import json
 import os
 import sys
@@ -283,10 +285,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@contextlib.contextmanager
+def native_output_to_stderr():
+    """While active, whatever native code writes to file descriptor 1 goes to stderr and only Python's `print`
+    reaches stdout, so `--json` output stays parseable: MuJoCo-Warp's solver warnings ("solver iterations limit
+    reached ...") are printed by Warp kernels through C stdio, not through `sys.stdout`."""
+    sys.stdout.flush()
+    try:  # Python's stdout is descriptor 1 itself (not a capture such as pytest's): keep it on the real stdout
+        on_fd1 = sys.stdout.fileno() == 1
+    except (AttributeError, OSError, ValueError):
+        on_fd1 = False
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    python_stdout = sys.stdout
+    if on_fd1:
+        sys.stdout = open(os.dup(saved), "w", encoding=python_stdout.encoding, closefd=True)
+    try:
+        yield
+    finally:
+        ctypes.CDLL(None).fflush(None)  # native output still buffered in C stdio goes to stderr, not to the JSON
+        if on_fd1:
+            sys.stdout.close()
+            sys.stdout = python_stdout
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        with native_output_to_stderr() if getattr(args, "json", False) else contextlib.nullcontext():
+            return args.func(args)
     except KeyError as e:  # unknown task ids carry their close matches
         print(f"conquer: {e.args[0]}", file=sys.stderr)
         return 2

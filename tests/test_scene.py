@@ -123,3 +123,19 @@ def test_solver_settings_overrides_are_typed_and_checked():
     for bad in (["no_such_field=1"], ["gap"], ["iterations=ten"], ["reduce_contacts=yes"]):
         with pytest.raises(ValueError):
             SolverSettings().overridden(bad)
+
+
+def test_json_output_keeps_native_prints_off_stdout(tmp_path):
+    """`--json` commands print only the JSON on stdout: text that native code writes to descriptor 1 (MuJoCo-Warp's
+    solver warnings come from Warp kernels through C stdio, and broke a backtest's JSON) goes to stderr."""
+    script = ("import ctypes, json\n"
+              "from conquer_rl.cli import native_output_to_stderr\n"
+              "with native_output_to_stderr():\n"
+              "    ctypes.CDLL(None).printf(b'solver iterations limit reached\\n')\n"
+              "    print(json.dumps({'hits': 42}))\n"
+              "print('after')\n"
+              "ctypes.CDLL(None).printf(b'native again\\n')\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert out.stdout.splitlines()[0] == '{"hits": 42}' and json.loads(out.stdout.splitlines()[0]) == {"hits": 42}
+    assert "solver iterations limit reached" in out.stderr and "solver" not in out.stdout
+    assert out.stdout.splitlines()[1:] == ["after", "native again"]  # descriptor 1 is restored afterwards
