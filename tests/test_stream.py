@@ -73,8 +73,9 @@ def test_matrix_metrics_and_task_aware_exactness(uninterrupted):
 
 
 def test_summary_records_the_entry_each_row_routes_to(uninterrupted):
-    """`eval_routes` names, per row, the library entry each task's R entry used; where it is the task's own entry
-    the routed SR equals the task-aware SR, and where it is another entry its SR is that entry's skill on the task."""
+    """`eval_routes` names, per row, the library entry each task's R entry used (an entry of the library), where it
+    is an already trained task's own entry the routed SR equals the task-aware SR, and the printed table counts the
+    last row's own-entry routes."""
     s = json.loads((uninterrupted / "summary.json").read_text())
     lib = SkillLibrary.open(uninterrupted / "library")
     ids, own = {e.id for e in lib.entries()}, s["entry_of_task"]
