@@ -163,7 +163,8 @@ def _cmd_transfer(args) -> int:
     from .continual.transfer import format_transfer, leave_one_out
 
     quiet_warp()
-    result = leave_one_out(args.dir, top_k=args.top_k)
+    log = (lambda m: print(m, file=sys.stderr)) if args.json else print  # with --json, stdout is the JSON only
+    result = leave_one_out(args.dir, top_k=args.top_k, log=log)
     print(json.dumps(result, indent=1) if args.json else format_transfer(result))
     return 0
 

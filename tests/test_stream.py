@@ -476,6 +476,21 @@ def test_leave_one_out_transfer(uninterrupted):
     assert (uninterrupted / "transfer.json").is_file()
 
 
+def test_transfer_json_is_all_that_reaches_stdout(uninterrupted, tmp_path, capsys):
+    """`conquer transfer DIR --json`: the evaluations' progress lines go to stderr, stdout parses as the study (the
+    seed-5 study's JSON had them mixed in); the memo is dropped so that the pairs are simulated and logged."""
+    import shutil
+
+    from conquer_rl.cli import main as cli
+
+    run = tmp_path / "run"
+    shutil.copytree(uninterrupted, run)
+    (run / "evals.json").unlink()
+    assert cli(["transfer", str(run), "--top-k", "1", "--json"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["top_k"] == 1 and "[eval]" in out.err and "[eval]" not in out.out
+
+
 def test_backtest_on_a_stream_library(uninterrupted, tmp_path, capsys):
     """`conquer library backtest --stream DIR`: the stream's (possibly partial) library, the queries of untrained
     tasks left out, and the SRs the stream measured (never simulated again) for the misses' comparison."""
