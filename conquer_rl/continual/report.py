@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .metrics import FINAL_ONLY, StreamResult, aggregate_seeds
+from .metrics import FINAL_ONLY, StreamResult, aggregate_seeds, mean_std
 
 METHOD_ORDER = ("conquer", "multitask", "ewc", "finetune", "scratch", "multihead", "random")
 """Column / row order of methods in the tables (others follow in the order first seen)."""
@@ -259,8 +259,10 @@ def paired_margins(groups: dict[str, list[tuple[Path, StreamResult]]]) -> dict[s
 
     refs = [lb for lb in groups if lb == REFERENCE or lb.startswith(REFERENCE + "@")]
     out: dict[str, dict] = {}
+    if not refs:
+        return out
     for label, members in groups.items():
-        if label in refs or not refs:
+        if label in refs:
             continue
         budget = members[0][1].budget
         ref = next((lb for lb in refs if groups[lb][0][1].budget == budget), refs[0])
@@ -272,8 +274,7 @@ def paired_margins(groups: dict[str, list[tuple[Path, StreamResult]]]) -> dict[s
         a, b = np.array([theirs[s] for s in seeds]), np.array([mine[s] for s in seeds])
         d = a - b
         t, p = (None, None) if np.ptp(d) == 0 else map(float, ttest_rel(a, b))
-        out[label] = {"reference": ref, "seeds": seeds, "margins": [float(x) for x in d], "mean": float(d.mean()),
-                      "std": float(d.std(ddof=1)), "n": len(seeds), "t": t, "p": p}
+        out[label] = {"reference": ref, "seeds": seeds, "margins": [float(x) for x in d], **mean_std(d), "t": t, "p": p}
     return out
 
 
