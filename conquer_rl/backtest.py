@@ -317,8 +317,8 @@ def measure_distances(embedder, task_ids=None, K: int = 16, repeats: int = 3, se
         "embedder": embedder.name, "K": K, "repeats": repeats,
         "redescription": {"max": max(red), "mean": float(np.mean(red)), "min": min(red)},
         "description_to_centroid_max": max(per_text_spread),
-        "between_tasks": {"min": pairs[0][0], "min_pair": pairs[0][1:], "median": float(np.median([p[0] for p in pairs])),
-                          "max": pairs[-1][0]},
+        "between_tasks": {"min": pairs[0][0], "min_pair": pairs[0][1:],
+                          "median": float(np.median([p[0] for p in pairs])), "max": pairs[-1][0]},
         "between_tasks_by_difference": {k: {"min": min(v), "max": max(v), "mean": float(np.mean(v))}
                                         for k, v in sorted(by_attr.items())},
         "instruction_to_own_centroid": {"min": min(q_own), "max": max(q_own)},

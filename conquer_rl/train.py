@@ -197,7 +197,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         log(f"resuming {out} from {ckpt.name} (iteration {runner.current_learning_iteration})")
     elif init_optimizer:
         runner.load(init_optimizer, load_cfg={"optimizer": True})
-    summary = summary or {"tasks": list(cfg.tasks), "task": cfg.tasks[0] if len(cfg.tasks) == 1 else "+".join(cfg.tasks),
+    summary = summary or {"tasks": list(cfg.tasks), "task": "+".join(cfg.tasks),
                           "mode": cfg.mode, "seed": cfg.seed, "card": card_name(device), "gpus": world,
                           "num_worlds": sum(e.num_envs for e in envs) * world, "evaluations": [],
                           "iterations": 0, "env_steps": 0, "train_s": 0.0, "collect_s": 0.0, "learn_s": 0.0,

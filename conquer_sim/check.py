@@ -117,8 +117,10 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
     obj_end = body_q[obj_ids, :2]
     disp = (obj_end - obj_start).norm(dim=-1)
     lift = body_q[obj_ids, 2] - spec.object.size[2] / 2  # height (m) of the object's bottom face when it rests flat
+    obj_speed = sim.view(sim.state_0.body_qd)[obj_ids, :3].norm(dim=-1)  # (m/s) at the end
     return {
-        "task": spec.task_id, "embodiment": spec.embodiment, "num_robots": spec.num_robots, "terrain": spec.terrain.kind,
+        "task": spec.task_id, "embodiment": spec.embodiment, "num_robots": spec.num_robots,
+        "terrain": spec.terrain.kind,
         "device": str(sim.device), "device_name": _device_name(sim.device), "num_envs": num_envs, "seconds": seconds,
         "control_steps": steps, "cuda_graph": sim.graph is not None,
         "bodies_per_robot": scene.info["bodies_per_robot"], "joints_per_robot": scene.info["joints_per_robot"],
@@ -130,7 +132,7 @@ def hold_pose(spec: TaskSpec, num_envs: int, seconds: float, device: str, settin
         "object_displacement_mean": round(float(disp.nan_to_num(0).mean()), 4),
         "object_bottom_end_min": round(float(lift.nan_to_num(math.inf).min()), 4),
         "object_bottom_end_max": round(float(lift.nan_to_num(-math.inf).max()), 4),
-        "object_speed_end_max": round(float(sim.view(sim.state_0.body_qd)[obj_ids, :3].norm(dim=-1).nan_to_num(0).max()), 4),
+        "object_speed_end_max": round(float(obj_speed.nan_to_num(0).max()), 4),
         "contacts_per_world": round(float(contacts) / samples / num_envs, 2),
         "solver_iterations_mean": round(float(niter_mean) / samples, 3),
         "solver_iterations_worst_world_by_quarter": [round(float(w) / max(c, 1), 3)

@@ -70,7 +70,8 @@ def fused(fn, compile: bool):
 
 
 def height_scan_grid() -> torch.Tensor:
-    """(187, 2) ray offsets (m) in the yaw-aligned base frame: x in [-0.8, 0.8], y in [-0.5, 0.5] at 0.1 m, x fastest."""
+    """(187, 2) ray offsets (m) in the yaw-aligned base frame: x in [-0.8, 0.8], y in [-0.5, 0.5] at 0.1 m,
+    x fastest."""
     xs = torch.arange(-0.8, 0.8 + 1e-6, 0.1)
     ys = torch.arange(-0.5, 0.5 + 1e-6, 0.1)
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
@@ -165,7 +166,8 @@ class PushEnv:
         self._point_max_speed = t(assets.POINT_MAX_SPEED, torch.float32)
         # spawn layout in the object frame (object yaw 0), rotated at each reset
         self.spawn_local = t(s.spawn_poses, torch.float32)  # (n, 3) x, y, yaw
-        self.object_z0 = self.spec.object.size[2] / 2 + (self.spec.terrain.noise_range[1] if self.spec.terrain.kind == "rough" else 0.0) + 0.002
+        bump = self.spec.terrain.noise_range[1] if self.spec.terrain.kind == "rough" else 0.0  # highest rough bump (m)
+        self.object_z0 = self.spec.object.size[2] / 2 + bump + 0.002
         poly = self.spec.object.footprint_polygon()
         normals, offsets = [], []
         for (x0, y0), (x1, y1) in zip(poly, poly[1:] + poly[:1]):

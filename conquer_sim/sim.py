@@ -63,8 +63,8 @@ class Simulator:
         robot_bodies = [int(i) for i in scene.robot_body_ids.reshape(-1)]
         self.object_contact = SensorContact(model, sensing_bodies=[int(i) for i in scene.object_body_ids],
                                             counterpart_bodies=robot_bodies, request_contact_attributes=False)
-        self.terrain_contact = SensorContact(model, sensing_bodies=robot_bodies, counterpart_shapes=[scene.ground_shape],
-                                             request_contact_attributes=False)
+        self.terrain_contact = SensorContact(model, sensing_bodies=robot_bodies,
+                                             counterpart_shapes=[scene.ground_shape], request_contact_attributes=False)
         kinds = set(self.object_contact.solver_observable_kinds) | set(self.terrain_contact.solver_observable_kinds)
         kinds.add(newton.solvers.SolverMuJoCo.ObservableKind.OVERFLOW)
         self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)

@@ -56,8 +56,10 @@ class ObjectSpec:
     def __post_init__(self):
         if self.shape not in SHAPES:
             close = difflib.get_close_matches(str(self.shape), SHAPES, n=3, cutoff=0.3)
-            _fail("object.shape", self.shape, f"unknown shape; use one of {SHAPES}" + (f" (close: {close})" if close else ""))
-        if len(self.size) != 3 or not all(isinstance(s, (int, float)) and math.isfinite(s) and s > 0 for s in self.size):
+            hint = f" (close: {close})" if close else ""
+            _fail("object.shape", self.shape, f"unknown shape; use one of {SHAPES}{hint}")
+        positive = all(isinstance(s, (int, float)) and math.isfinite(s) and s > 0 for s in self.size)
+        if len(self.size) != 3 or not positive:
             _fail("object.size", self.size, "needs three positive finite lengths (L, W, H) in m")
         if not (isinstance(self.mass, (int, float)) and math.isfinite(self.mass) and self.mass > 0):
             _fail("object.mass", self.mass, "must be a positive finite mass in kg")
@@ -180,13 +182,15 @@ class TaskSpec:
             _fail("embodiment", self.embodiment, f"unknown embodiment; use one of {EMBODIMENTS}")
         if not (isinstance(self.num_robots, int) and 1 <= self.num_robots <= MAX_ROBOTS):
             _fail("num_robots", self.num_robots, f"must be an int in 1..{MAX_ROBOTS}")
-        if not (self.episode_length_s > 0 and self.sim_dt > 0 and isinstance(self.decimation, int) and self.decimation >= 1):
+        decimation_ok = isinstance(self.decimation, int) and self.decimation >= 1
+        if not (self.episode_length_s > 0 and self.sim_dt > 0 and decimation_ok):
             _fail("episode_length_s", (self.episode_length_s, self.sim_dt, self.decimation),
                   "episode length and dt must be positive and decimation an int >= 1")
         if self.num_envs is not None and not (isinstance(self.num_envs, int) and self.num_envs >= 1):
             _fail("num_envs", self.num_envs, "must be None or an int >= 1")
         if not self.instruction:
-            object.__setattr__(self, "instruction", default_instruction(self.num_robots, self.terrain.kind, self.object.shape))
+            object.__setattr__(self, "instruction",
+                               default_instruction(self.num_robots, self.terrain.kind, self.object.shape))
         spawn_layout(self)  # raises TaskSpecError naming num_robots / object.size when the scene cannot place them
 
     @property
@@ -227,7 +231,8 @@ def default_instruction(num_robots: int, terrain: str, shape: str) -> str:
     """The paper's instruction pattern: 'Two robot dogs on flat terrain push a yellow cuboid box toward the goal.'"""
     dogs = "robot dog" if num_robots == 1 else "robot dogs"
     verb = "pushes" if num_robots == 1 else ("surround and push" if num_robots >= 3 else "push")
-    return f"{COUNT_WORDS[num_robots]} {dogs} on {terrain} terrain {verb} a yellow {SHAPE_WORDS[shape]} box toward the goal."
+    return (f"{COUNT_WORDS[num_robots]} {dogs} on {terrain} terrain {verb} a yellow {SHAPE_WORDS[shape]} box "
+            "toward the goal.")
 
 
 def _ray_to_boundary(polygon: list[tuple[float, float]], angle: float) -> float:

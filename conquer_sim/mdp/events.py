@@ -68,7 +68,8 @@ def apply_reset(env, mask: torch.Tensor) -> None:
     cfg, model = env.events, env.sim.model
     if cfg.object_mass_scale_range is None:
         return
-    scale = torch.where(mask, _uniform(env, (env.num_envs,), *cfg.object_mass_scale_range), env.object_mass / env._object_mass0)
+    drawn = _uniform(env, (env.num_envs,), *cfg.object_mass_scale_range)
+    scale = torch.where(mask, drawn, env.object_mass / env._object_mass0)
     mass, inv = env.sim.view(model.body_mass), env.sim.view(model.body_inv_mass)
     inertia, inv_inertia = env.sim.view(model.body_inertia), env.sim.view(model.body_inv_inertia)
     ids = env.object_ids
