@@ -282,3 +282,31 @@ def test_result_json_keeps_number_lists_on_one_line(tmp_path):
     assert '    [0.5, 1.0],\n    [0.25, null]\n' in text  # R reads as a matrix, one row per line
     assert '"t0": [0.1, -2e-07, 3]' in text and '"0": ["s0001", null]' in text  # a short row of ids: one line
     assert '"task_ids": [\n    "task-00-with-a-long-name",\n' in text and not (tmp_path / "s.json.tmp").exists()
+
+
+ROOT = Path(__file__).resolve().parents[1]
+CPU_RESULTS = sorted(p for p in (ROOT / "results/cpu").iterdir() if (p / "report").is_dir())
+
+
+@pytest.mark.parametrize("results", CPU_RESULTS, ids=lambda p: p.name)
+def test_the_committed_cpu_reports_match_their_runs(results, tmp_path):
+    """Each committed report under results/cpu is what `conquer report` writes from the committed runs beside it,
+    so adding a seed without regenerating the report (or editing a table by hand) fails here."""
+    runs = [p for p in sorted(results.iterdir()) if p.name != "report"]
+    write_report(runs, tmp_path)
+    for name in ("main_results.md", "main_results.csv", "per_task_final_sr.md", "per_task_final_sr.csv",
+                 "paired.md", "paired.csv"):
+        assert (tmp_path / name).read_text() == (results / "report" / name).read_text(), f"{results.name}/{name}"
+
+
+def test_the_readme_routing_table_quotes_the_committed_report():
+    """The README's 14-task routing table (semantic vs random) carries the committed report's Final SR cells."""
+    rows = {r[0]: r for r in csv.reader((ROOT / "results/cpu/canonical14-point-mini/report/main_results.csv")
+                                        .read_text().splitlines()[1:])}
+    readme = (ROOT / "README.md").read_text().splitlines()
+    for label, prefix in (("conquer", "| semantic (`conquer`) |"), ("random", "| random (`random`) |")):
+        cell = f"{float(rows[label][5]):.1f} ± {float(rows[label][6]):.1f}"  # the CSV is in percent
+        line = next(x for x in readme if x.startswith(prefix))
+        assert cell in line, f"README's {label} row {line!r} lacks the report's Final SR {cell}"
+        per_seed = line.rstrip(" |").rsplit("|", 1)[-1].split("/")
+        assert len(per_seed) == int(rows[label][1]), f"README's {label} row lists {len(per_seed)} seeds, report {rows[label][1]}"
