@@ -309,4 +309,4 @@ def test_the_readme_routing_table_quotes_the_committed_report():
         line = next(x for x in readme if x.startswith(prefix))
         assert cell in line, f"README's {label} row {line!r} lacks the report's Final SR {cell}"
         per_seed = line.rstrip(" |").rsplit("|", 1)[-1].split("/")
-        assert len(per_seed) == int(rows[label][1]), f"README's {label} row lists {len(per_seed)} seeds, report {rows[label][1]}"
+        assert len(per_seed) == int(rows[label][1]), f"README's {label} row lists {len(per_seed)} seeds"
