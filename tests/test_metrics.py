@@ -292,8 +292,7 @@ CPU_RESULTS = sorted(p for p in (ROOT / "results/cpu").iterdir() if (p / "report
 def test_the_committed_cpu_reports_match_their_runs(results, tmp_path):
     """Each committed report under results/cpu is what `conquer report` writes from the committed runs beside it,
     so adding a seed without regenerating the report (or editing a table by hand) fails here."""
-    runs = [p for p in sorted(results.iterdir()) if p.name != "report"]
-    write_report(runs, tmp_path)
+    write_report([results], tmp_path)  # find_summaries picks the run directories; report/ holds no summary.json
     for name in ("main_results.md", "main_results.csv", "per_task_final_sr.md", "per_task_final_sr.csv",
                  "paired.md", "paired.csv"):
         assert (tmp_path / name).read_text() == (results / "report" / name).read_text(), f"{results.name}/{name}"
@@ -301,12 +300,13 @@ def test_the_committed_cpu_reports_match_their_runs(results, tmp_path):
 
 def test_the_readme_routing_table_quotes_the_committed_report():
     """The README's 14-task routing table (semantic vs random) carries the committed report's Final SR cells."""
-    rows = {r[0]: r for r in csv.reader((ROOT / "results/cpu/canonical14-point-mini/report/main_results.csv")
-                                        .read_text().splitlines()[1:])}
+    with open(ROOT / "results/cpu/canonical14-point-mini/report/main_results.csv") as f:
+        rows = {r["method"]: r for r in csv.DictReader(f)}
     readme = (ROOT / "README.md").read_text().splitlines()
     for label, prefix in (("conquer", "| semantic (`conquer`) |"), ("random", "| random (`random`) |")):
-        cell = f"{float(rows[label][5]):.1f} ± {float(rows[label][6]):.1f}"  # the CSV is in percent
+        r = rows[label]
+        cell = f"{float(r['final_sr_mean']):.1f} ± {float(r['final_sr_std']):.1f}"  # the CSV is in percent
         line = next(x for x in readme if x.startswith(prefix))
         assert cell in line, f"README's {label} row {line!r} lacks the report's Final SR {cell}"
         per_seed = line.rstrip(" |").rsplit("|", 1)[-1].split("/")
-        assert len(per_seed) == int(rows[label][1]), f"README's {label} row lists {len(per_seed)} seeds"
+        assert len(per_seed) == int(r["n"]), f"README's {label} row lists {len(per_seed)} seeds"
