@@ -310,3 +310,18 @@ def test_the_readme_routing_table_quotes_the_committed_report():
         assert cell in line, f"README's {label} row {line!r} lacks the report's Final SR {cell}"
         per_seed = line.rstrip(" |").rsplit("|", 1)[-1].split("/")
         assert len(per_seed) == int(r["n"]), f"README's {label} row lists {len(per_seed)} seeds"
+
+
+def test_the_readme_backtest_table_quotes_the_committed_backtests():
+    """The README's 14-task backtest table lists, seed by seed, the embedding-only hits of each committed
+    `conquer-sN/backtest_{project,heldout}.json`, and says "100% in all" with embedding + facts only when it is."""
+    runs = ROOT / "results/cpu/canonical14-point-mini"
+    seeds = sorted(int(p.name.removeprefix("conquer-s")) for p in runs.glob("conquer-s*"))
+    readme = (ROOT / "README.md").read_text().splitlines()
+    for queries in ("project", "heldout"):
+        found = [json.loads((runs / f"conquer-s{s}/backtest_{queries}.json").read_text()) for s in seeds]
+        line = next(x for x in readme if x.startswith(f"| `{queries}.tsv` |"))
+        _, embedding_cell, facts_cell, _ = line.split("|")[1:]
+        quoted = [part.strip().split(" ")[0] for part in embedding_cell.split(" / ")]
+        assert quoted == [f"{b['hits']}/{b['total']}" for b in found], f"README's {queries} row {line!r}"
+        assert all(b["facts_hits"] == b["total"] for b in found) == ("100% in all" in facts_cell), facts_cell
