@@ -298,30 +298,33 @@ def test_the_committed_cpu_reports_match_their_runs(results, tmp_path):
         assert (tmp_path / name).read_text() == (results / "report" / name).read_text(), f"{results.name}/{name}"
 
 
-def test_the_readme_routing_table_quotes_the_committed_report():
-    """The README's 14-task routing table (semantic vs random) carries the committed report's Final SR cells."""
+def test_the_routing_table_quotes_the_committed_report():
+    """docs/cpu_streams.md's 14-task routing table (semantic vs random) carries the committed report's Final SR cells,
+    one per seed, and the README's summary quotes the same means."""
     with open(ROOT / "results/cpu/canonical14-point-mini/report/main_results.csv") as f:
         rows = {r["method"]: r for r in csv.DictReader(f)}
-    readme = (ROOT / "README.md").read_text().splitlines()
+    doc = (ROOT / "docs/cpu_streams.md").read_text().splitlines()
+    readme = " ".join((ROOT / "README.md").read_text().split())
     for label, prefix in (("conquer", "| semantic (`conquer`) |"), ("random", "| random (`random`) |")):
         r = rows[label]
         cell = f"{float(r['final_sr_mean']):.1f} ± {float(r['final_sr_std']):.1f}"  # the CSV is in percent
-        line = next(x for x in readme if x.startswith(prefix))
-        assert cell in line, f"README's {label} row {line!r} lacks the report's Final SR {cell}"
+        line = next(x for x in doc if x.startswith(prefix))
+        assert cell in line, f"cpu_streams.md's {label} row {line!r} lacks the report's Final SR {cell}"
         per_seed = line.rstrip(" |").rsplit("|", 1)[-1].split("/")
-        assert len(per_seed) == int(r["n"]), f"README's {label} row lists {len(per_seed)} seeds"
+        assert len(per_seed) == int(r["n"]), f"cpu_streams.md's {label} row lists {len(per_seed)} seeds"
+        assert f"{cell}%" in readme, f"the README's CPU-streams summary lacks {label}'s {cell}%"
 
 
-def test_the_readme_backtest_table_quotes_the_committed_backtests():
-    """The README's 14-task backtest table lists, seed by seed, the embedding-only hits of each committed
+def test_the_backtest_table_quotes_the_committed_backtests():
+    """docs/cpu_streams.md's 14-task backtest table lists, seed by seed, the embedding-only hits of each committed
     `conquer-sN/backtest_{project,heldout}.json`, and says "100% in all" with embedding + facts only when it is."""
     runs = ROOT / "results/cpu/canonical14-point-mini"
     seeds = sorted(int(p.name.removeprefix("conquer-s")) for p in runs.glob("conquer-s*"))
-    readme = (ROOT / "README.md").read_text().splitlines()
+    doc = (ROOT / "docs/cpu_streams.md").read_text().splitlines()
     for queries in ("project", "heldout"):
         found = [json.loads((runs / f"conquer-s{s}/backtest_{queries}.json").read_text()) for s in seeds]
-        line = next(x for x in readme if x.startswith(f"| `{queries}.tsv` |"))
+        line = next(x for x in doc if x.startswith(f"| `{queries}.tsv` |"))
         _, embedding_cell, facts_cell, _ = line.split("|")[1:]
         quoted = [part.strip().split(" ")[0] for part in embedding_cell.split(" / ")]
-        assert quoted == [f"{b['hits']}/{b['total']}" for b in found], f"README's {queries} row {line!r}"
+        assert quoted == [f"{b['hits']}/{b['total']}" for b in found], f"cpu_streams.md's {queries} row {line!r}"
         assert all(b["facts_hits"] == b["total"] for b in found) == ("100% in all" in facts_cell), facts_cell
