@@ -205,6 +205,17 @@ def test_report_pairs_each_method_with_conquer_on_shared_seeds(tmp_path):
     assert "Fine-tune" not in md and md in (tmp_path / "rep" / "report.md").read_text()
 
 
+def test_report_lists_each_methods_runs_in_seed_order(tmp_path):
+    """Runs come in path order (a directory of `conquer-s10`, `conquer-s2` ... sorts s10 first); the report lists
+    them by seed, so the committed reports do not change with how their run directories are named or passed."""
+    dirs = _write_runs(tmp_path / "runs", descriptors=False)
+    res = write_report(list(reversed(dirs)), tmp_path / "rep")
+    assert res["methods"]["conquer"]["seeds"] == [0, 1]
+    assert res["methods"]["conquer"]["runs"] == [str(d / "summary.json") for d in dirs[:2]]
+    rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "rep" / "main_results.csv"))}
+    assert rows["conquer"]["seeds"] == "0 1"
+
+
 def test_report_without_descriptors_and_from_a_parent_dir(tmp_path):
     _write_runs(tmp_path / "runs", descriptors=False)
     (tmp_path / "runs" / "conquer_s0" / "stage_01").mkdir()

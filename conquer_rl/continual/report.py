@@ -78,7 +78,8 @@ def _group(runs: list[tuple[Path, StreamResult]]) -> dict[str, list[tuple[Path, 
         budgets = list(dict.fromkeys(r.budget for _, r in by_method[m]))
         for bud in budgets:  # one group per (method, budget); label with the budget only when it varies
             label = m if len(budgets) == 1 else f"{m}@{bud}"
-            groups[label] = [(p, r) for p, r in by_method[m] if r.budget == bud]
+            groups[label] = sorted(((p, r) for p, r in by_method[m] if r.budget == bud),
+                                   key=lambda run: run[1].seed)  # seed order, not path order (s10 before s2)
     return groups
 
 
