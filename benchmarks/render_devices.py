@@ -1,7 +1,9 @@
 """Render one task's reset state on each device and compare the images (issue 5: views on CPU and GPU).
 
-For each device: build the env (same seed, so the same reset state), render the side and top views at WxH, time a
-second render (the first compiles), and save the PNGs. With two devices the JSON gives, per view, the share of
+For each device: build the env and reset it, render the side and top views at WxH, time a second render (the first
+compiles), and save the PNGs. Torch's CPU and CUDA generators draw different reset states from the same seed, so every
+device after the first takes the first one's body poses and target before rendering: the images then differ only by
+the renderer (stop 40's H100 JSON predates this and compares two different states). With two devices the JSON gives, per view, the share of
 pixels whose RGB differs by more than 8 (of 255) between them and the mean absolute difference.
   python benchmarks/render_devices.py --devices cpu cuda --task 2d-cuboid-flat --out DIR
 """
@@ -34,11 +36,16 @@ def main() -> None:
     quiet_warp()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows, images = {}, {}
+    rows, images, first_env = {}, {}, None
     for dev in a.devices:
         t0 = time.perf_counter()
         env = PushEnv(a.task, num_envs=1, device=dev, seed=0)
         env.reset()
+        if first_env is None:
+            first_env = env
+        else:  # the first device's state: body_q is a view of the simulator's state that the renderer reads
+            env.body_q.copy_(first_env.body_q.to(env.body_q.device))
+            env.target_pos.copy_(first_env.target_pos.to(env.target_pos.device))
         built = time.perf_counter() - t0
         t0 = time.perf_counter()
         render.render_views(env, 0, a.width, a.height)
