@@ -3,8 +3,9 @@
 For each device: build the env and reset it, render the side and top views at WxH, time a second render (the first
 compiles), and save the PNGs. Torch's CPU and CUDA generators draw different reset states from the same seed, so every
 device after the first takes the first one's body poses and target before rendering: the images then differ only by
-the renderer (stop 40's H100 JSON predates this and compares two different states). With two devices the JSON gives, per view, the share of
-pixels whose RGB differs by more than 8 (of 255) between them and the mean absolute difference.
+the renderer (stop 40's H100 JSON predates this and compares two different states). With two devices the JSON gives,
+per view, the share of pixels whose RGB differs by more than 8 (of 255) between them and the mean absolute
+difference.
   python benchmarks/render_devices.py --devices cpu cuda --task 2d-cuboid-flat --out DIR
 """
 
