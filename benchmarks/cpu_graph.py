@@ -1,6 +1,8 @@
 """Control-step time of `PushEnv` stepped eagerly (one Python Warp launch per kernel, ~500 per control step) and
 replayed from a captured graph (`Simulator.step`, the default: Warp's CPU capture on CPU, a CUDA graph on GPU), same
-task, seed and random actions, with a check that both give the same rewards and body states bit for bit.
+task, seed and random actions, with a check that both give the same rewards and body states bit for bit and, where
+they do not, the largest differences. `--repeat-eager` steps eagerly a second time, which tells a graph that differs
+from eager stepping apart from eager stepping that differs from itself (on CUDA, contacts are accumulated with atomics).
 
     python benchmarks/cpu_graph.py --out benchmarks/results/cpu_graph.json       (--device cuda on a GPU)
 """
@@ -37,6 +39,13 @@ def run(task: str, worlds: int, steps: int, graph: bool, device: str,
     return torch.stack(rewards), env.body_q.clone(), ms
 
 
+def differences(r0: torch.Tensor, q0: torch.Tensor, r1: torch.Tensor, q1: torch.Tensor) -> dict:
+    """Whether two runs' rewards and final body states (position m, quaternion) agree bit for bit, and their largest
+    absolute differences."""
+    return {"bit_identical": bool(torch.equal(r0, r1) and torch.equal(q0, q1)),
+            "reward_max_abs_diff": float((r0 - r1).abs().max()), "body_q_max_abs_diff": float((q0 - q1).abs().max())}
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", default=["1d-cube-flat-point-mini", "3d-tri-rough-point-mini",
@@ -44,6 +53,7 @@ def main():
     p.add_argument("--worlds", type=int, default=4)
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--repeat-eager", action="store_true", help="also compare a second eager run with the first")
     p.add_argument("--out")
     args = p.parse_args()
     quiet_warp()
@@ -53,8 +63,10 @@ def main():
         r1, q1, graph_ms = run(task, args.worlds, args.steps, True, args.device)
         row = {"task": task, "device": card, "worlds": args.worlds, "steps": args.steps,
                "eager_ms_per_step": round(eager_ms, 2), "graph_ms_per_step": round(graph_ms, 2),
-               "speedup": round(eager_ms / graph_ms, 2),
-               "bit_identical": bool(torch.equal(r0, r1) and torch.equal(q0, q1))}
+               "speedup": round(eager_ms / graph_ms, 2), **differences(r0, q0, r1, q1)}
+        if args.repeat_eager:
+            r2, q2, _ = run(task, args.worlds, args.steps, False, args.device)
+            row["eager_repeat"] = differences(r0, q0, r2, q2)
         print("RESULT", json.dumps(row), flush=True)
         rows.append(row)
     if args.out:
