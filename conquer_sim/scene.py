@@ -143,10 +143,13 @@ class Scene:
         (equal to the simulator's triangulated surface at the grid nodes), clamped at the patch border."""
         import torch
 
-        if self.terrain_heights is None:
-            return torch.zeros(xy.shape[:-1], device=xy.device)
+        # the cached grid is looked up first: inside torch.compile, touching the numpy array makes Dynamo guard on
+        # a `from_numpy` tensor, a guard that fails under inference mode (the env's rough-terrain units then fell
+        # back to eager on CUDA: stop 41)
         grid = self._height_grid.get(xy.device)
         if grid is None:
+            if self.terrain_heights is None:
+                return torch.zeros(xy.shape[:-1], device=xy.device)
             grid = self._height_grid[xy.device] = torch.as_tensor(self.terrain_heights, device=xy.device)
         n = grid.shape[0]
         res = 2 * self.terrain_extent / (n - 1)

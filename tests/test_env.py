@@ -263,3 +263,22 @@ def test_cpu_graph_steps_as_eager(task):
     _step_alike(eager, graphed, 12, torch.Generator().manual_seed(2))
     assert eager.sim.graph is None and graphed.sim.graph is not None
     assert int(eager.episodes_done) == int(graphed.episodes_done) >= 6
+
+
+def test_compiled_rough_env_stays_compiled_under_inference_mode():
+    """rsl-rl collects under `torch.inference_mode`; the rough terrain's height grid must not make Dynamo guard on
+    a numpy-backed tensor there (that guard failed, and the compiled units fell back to eager with a warning, which
+    cost the CUDA stream its compiled rough-terrain stages at stop 41). Compiled and eager steps also agree."""
+    import warnings
+
+    compiled, eager = (PushEnv("1d-cube-rough-point-mini", num_envs=4, seed=0, compile=c) for c in (True, False))
+    a = compiled.zero_actions()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        outs = [env.step(a) for env in (compiled, eager)]
+        with torch.inference_mode():
+            for _ in range(3):
+                outs = [env.step(a) for env in (compiled, eager)]
+    assert not [w for w in caught if "torch.compile" in str(w.message)]
+    (obs_c, r_c, *_), (obs_e, r_e, *_) = outs
+    assert torch.allclose(obs_c["policy"], obs_e["policy"], atol=1e-5) and torch.allclose(r_c, r_e, atol=1e-5)
