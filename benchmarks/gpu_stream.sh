@@ -13,8 +13,9 @@
 # RUNS=/tmp/gw/runs keeps the stream directory on the device machine between calls (while it stays warm, i.e. calls
 # back to back): a later call continues from there instead of the repository's copy, so the work can be cut into
 # short calls (LIMIT=150) that each return an archive, and a machine taken back mid-call loses only that call.
-# What comes back is what the committed results need: rsl-rl's per-term console lines are left out of stream.log
-# (TensorBoard has them) and only the unfinished stage keeps a checkpoint (a finished stage's skill is its output).
+# What comes back is what the committed results need: stream.log holds one line per learning iteration
+# (benchmarks/compact_log.py folds rsl-rl's console block; TensorBoard has every value) and only the unfinished stage
+# keeps a checkpoint (a finished stage's skill is its output).
 set -euo pipefail
 NAME=$1; shift
 python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || python3 -m pip install -q --no-deps -e .
@@ -24,7 +25,7 @@ if [ -d "$RUN" ] && [ -n "${RUNS:-}" ]; then echo "continuing $RUN (kept on this
 else mkdir -p "$RUN"; [ -d "results/gpu/$NAME" ] && cp -r "results/gpu/$NAME/." "$RUN/"; fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 timeout -k 45 "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
-  | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model\|^\s*Episode_Reward/" >> "$RUN/stream.log" || true
+  | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model" | python3 benchmarks/compact_log.py >> "$RUN/stream.log" || true
 grep -E "^\[(stream|eval|train)\]|^resuming|Error|error" "$RUN/stream.log" | tail -30 || true  # no match must not end the call before its archive is written
 # what a resumed stream needs and the results keep, no more (the device tool returns a limited size, and the results
 # are carried with every later call): the newest checkpoint of the unfinished stage only, no copy of a retrieved

@@ -59,6 +59,10 @@ if sys.argv[1:3] == ["-m", "conquer_rl.cli"]:
         (run / f"stages/01-b/train/model_{{it}}.pt").write_text(str(it))
     (run / "state.json").write_text(json.dumps({{"done": ["base", "00-a"]}}))
     print("[stream] call", n)
+    print("#" * 80)
+    print("\\x1b[1m   Learning iteration 0/2   \\x1b[0m \\n\\n   Total steps: 96 \\n   Steps per second: 1000 \\n"
+          "   Mean reward: 1.50\\n   Episode_Reward/alive: 0.10\\n   Metrics/success_rate: 0.2500\\n" + "-" * 80 +
+          "\\n   Iteration time: 0.10s\\n   Time elapsed: 0:00:01\\n   ETA: 0:00:01\\n")
     sys.exit(0)
 os.execv({python!r}, [{python!r}] + sys.argv[1:])
 """
@@ -82,10 +86,11 @@ def _gpu_stream_call(root, out, runs=None) -> dict:
 def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resumes(tmp_path):
     """`benchmarks/gpu_stream.sh`: a call starts from the repository's copy of the stream, or with RUNS from the copy
     an earlier call left on the machine; its archive keeps the newest checkpoint of the unfinished stage only, no
-    checkpoint or retrieved-skill copy of a finished stage and no routing files."""
+    checkpoint or retrieved-skill copy of a finished stage and no routing files, and its log one line per iteration."""
     root = tmp_path / "repo"
     (root / "benchmarks").mkdir(parents=True)
-    (root / "benchmarks" / "gpu_stream.sh").write_bytes((ROOT / "benchmarks" / "gpu_stream.sh").read_bytes())
+    for script in ("gpu_stream.sh", "compact_log.py"):
+        (root / "benchmarks" / script).write_bytes((ROOT / "benchmarks" / script).read_bytes())
     (root / "results" / "gpu" / "s").mkdir(parents=True)
     (root / "results" / "gpu" / "s" / "evals.json").write_text("{}")
     stub = root / "stub"
@@ -98,7 +103,9 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
     first = _gpu_stream_call(root, tmp_path / "out1", runs)
     assert first["s/evals.json"] == "{}" and first["s/calls.txt"] == "0 "
     assert sorted(k for k in first if k.startswith("s/stages/")) == ["s/stages/01-b/train/model_1.pt"]
-    assert "[stream] call 0" in first["s/stream.log"]
+    # rsl-rl's console block of an iteration is one line of the log (the log is carried with every later call)
+    assert first["s/stream.log"] == ("[stream] call 0\n[it 0/2] steps/s=1000 reward=1.50 success_rate=0.2500 "
+                                     "it_time=0.10s eta=0:00:01\n")
     (root / "results" / "gpu" / "s" / "evals.json").write_text("stale")  # a warm machine's copy wins
     second = _gpu_stream_call(root, tmp_path / "out2", runs)
     assert second["s/evals.json"] == "{}" and second["s/calls.txt"] == "0 1 "

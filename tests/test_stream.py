@@ -4,6 +4,7 @@ mid-stage whose resumed run ends with the same library as an uninterrupted one."
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -206,9 +207,9 @@ def test_a_run_begun_before_a_speed_only_setting_existed_resumes(uninterrupted, 
 
 GPU_STREAM = Path(__file__).resolve().parents[1] / "results/gpu/canonical14-conquer-s0"
 # the README's resume command (GPU stream), with the `--device cuda` that benchmarks/gpu_stream.sh adds
-GPU_STREAM_ARGS = ("stream --device cuda --stream canonical14 --method conquer --seed 0 --base-init "
-                   "results/gpu/1d-cube-flat-base-s0/backbone.safetensors --base-iterations 300 --save-interval 25 "
-                   "--eval-stall 150")
+GPU_STREAM_ARGS = "stream --device cuda " + re.search(
+    r"`RUNS=\S+ LIMIT=\d+ bash benchmarks/gpu_stream.sh canonical14-conquer-s0 ([^`]+)`",
+    (GPU_STREAM.parents[2] / "README.md").read_text()).group(1)
 
 
 def test_the_committed_gpu_stream_resumes_with_its_documented_command(tmp_path):
