@@ -255,8 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--eval-workers", type=int, help="processes evaluating a row of R at once (default: 1 on CPU; "
                                                      "on a GPU one per task, up to the cores less 2)")
     st.add_argument("--eval-stall", type=float,
-                    help="seconds the eval workers may go without finishing an evaluation before the stream stops "
-                         "them and evaluates in its own process (default 300)")
+                    help="seconds the eval workers may go without finishing an evaluation or an env build before the "
+                         "stream stops them and evaluates in its own process (default 300)")
     st.add_argument("--rollout", type=int, help="steps per env per iteration")
     st.add_argument("--save-interval", type=int, help="iterations between checkpoints (default 50); a GPU stage "
                                                       "killed mid-way resumes from its last one")

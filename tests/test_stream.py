@@ -369,8 +369,47 @@ def test_a_stalled_worker_pool_falls_back_to_the_stream_process(uninterrupted, t
     s.cfg.eval_stall_s = 0.01
     s.evaluate_many([(str(s.out / v["skill"]), v["task"]) for v in serial.values()])
     assert s._pool is None and s.cfg.eval_workers == 1
-    assert any("TimeoutError: no evaluation finished in 0.01 s" in line for line in lines), lines
+    assert any("TimeoutError: no evaluation or env build finished in 0.01 s" in line for line in lines), lines
     _assert_same_evaluations(s.out, serial)
+
+
+def test_a_pool_that_still_builds_is_not_taken_for_stalled(uninterrupted, tmp_path):
+    """The stall clock restarts at every env build that finishes: a cold pool whose builds finish every 0.3 s and
+    whose evaluations take 1.2 s keeps its row under a 0.5 s stall (no evaluation finished in the first 0.5 s); the
+    same evaluations after the last build has finished are taken for stalled."""
+    import threading
+    from concurrent.futures import Future
+
+    class ColdPool:  # EvalPool's interface, with timed futures instead of processes
+        def __init__(self, build_times):
+            self.builds = [Future() for _ in build_times]
+            for f, t in zip(self.builds, build_times):
+                threading.Timer(t, f.set_result, (t,)).start()
+
+        def builds_in_flight(self):
+            return {f for f in self.builds if not f.done()}
+
+        def submit(self, skill, task, backbone, episodes, seed):
+            f = Future()
+            result = {"sr": 0.25, "mean_return": 1.0, "seconds": 1.2, "build_s": 0.0}
+            threading.Timer(1.2, f.set_result, (result,)).start()
+            return f
+
+        def close(self, finish=True):
+            pass
+
+    for name, build_times, stalls in (("building", (0.3, 0.6, 0.9), False), ("built", (), True)):
+        lines = []
+        s, serial = _stream_without_evals(uninterrupted, tmp_path / name, log=lines.append)
+        s.cfg.eval_stall_s = 0.5
+        s._pool = ColdPool(build_times)
+        if stalls:  # the evaluations then run in the stream's process: spare the simulation
+            s.success_rate = lambda skill, task: None
+        s.evaluate_many([(str(s.out / v["skill"]), v["task"]) for v in serial.values()])
+        assert any("worker pool failed" in line for line in lines) == stalls, lines
+        if not stalls:
+            assert s.cfg.eval_workers == 2 and {v["sr"] for v in s._evals.values()} == {0.25}
+            assert s._evals.keys() == serial.keys()
 
 
 def test_a_stream_stopped_mid_build_does_not_wait_for_its_workers():

@@ -84,6 +84,10 @@ class EvalPool:
         for task in list(self._slot):
             self._builds.append(self._executor(task).submit(_build, task, episodes, seed))
 
+    def builds_in_flight(self) -> set[Future]:
+        """The env builds of `prepare` that have not finished yet."""
+        return {f for f in self._builds if not f.done()}
+
     def submit(self, skill: str, task: str, backbone: str, episodes: int, seed: int) -> Future:
         for f in self._builds:  # a failed build raises here, not as a puzzling evaluation error later
             if f.done():

@@ -114,10 +114,10 @@ class StreamConfig:
     """Worker processes for the evaluations of a row of R (`eval_pool`; 1: in the stream's process). Speed only:
     any count gives the same results, and a run resumes under another."""
     eval_stall_s: float = 300.0
-    """Seconds the worker pool may go without finishing an evaluation (env builds and first-use kernel compiles
-    included) before the stream takes it for hung: it stops the workers and evaluates the rest in its own process.
-    A hung worker then costs one stall instead of the call, where the call's limit leaves room for it (gpu_stream.sh's
-    default LIMIT is 480 s; shorter calls want a shorter stall). Speed only."""
+    """Seconds the worker pool may go without finishing an evaluation or one of its env builds (first-use kernel
+    compiles included) before the stream takes it for hung: it stops the workers and evaluates the rest in its own
+    process. A hung worker then costs one stall instead of the call, where the call's limit leaves room for it
+    (gpu_stream.sh's default LIMIT is 480 s; shorter calls want a shorter stall). Speed only."""
     mappo: MappoConfig = field(default_factory=MappoConfig)
 
     def to_json(self) -> dict:
@@ -419,22 +419,28 @@ class Stream:
                 self.success_rate(skill, task)
 
     def _evaluate_pooled(self, todo: dict) -> None:
-        """`todo`'s evaluations in the `EvalPool`, each memoised as it arrives; `TimeoutError` when none finishes
-        for `eval_stall_s`."""
+        """`todo`'s evaluations in the `EvalPool`, each memoised as it arrives; `TimeoutError` when neither an
+        evaluation nor a worker's env build finishes for `eval_stall_s` (a cold pool's workers that still build and
+        compile make progress; a hung one makes none: at stop 41 a fresh H100's 14 workers finished no evaluation in
+        150 s, and the row's later pools took 83-94 s)."""
         from concurrent.futures import FIRST_COMPLETED, wait
 
         t0 = time.perf_counter()
-        futures = {self._open_pool().submit(skill, task, self.backbone, self.cfg.eval_episodes, self.cfg.eval_seed): k
+        pool = self._open_pool()
+        futures = {pool.submit(skill, task, self.backbone, self.cfg.eval_episodes, self.cfg.eval_seed): k
                    for k, (skill, task) in todo.items()}
-        pending = set(futures)
+        pending, builds = set(futures), pool.builds_in_flight()
         while pending:
-            done, pending = wait(pending, timeout=self.cfg.eval_stall_s, return_when=FIRST_COMPLETED)
+            done, _ = wait(pending | builds, timeout=self.cfg.eval_stall_s, return_when=FIRST_COMPLETED)
             if not done:
-                raise TimeoutError(f"no evaluation finished in {self.cfg.eval_stall_s:g} s ({len(pending)} left)")
-            for f in done:
+                raise TimeoutError(f"no evaluation or env build finished in {self.cfg.eval_stall_s:g} s "
+                                   f"({len(pending)} left)")
+            builds -= done
+            for f in done & pending:
                 r = f.result()
                 skill, task = todo[futures[f]]
                 self._remember(futures[f], skill, task, r, r["seconds"], r["build_s"])
+            pending -= done
         self.log(f"[eval] {len(todo)} evaluations in {min(len(todo), self.cfg.eval_workers)} worker processes: "
                  f"{time.perf_counter() - t0:.1f} s")
 
