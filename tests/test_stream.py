@@ -610,3 +610,43 @@ def test_go2_stream_runs_the_gpu_streams_path_on_cpu(tmp_path, monkeypatch):
     assert by_task["2d-cuboid-rough"].metadata["team_size"] == 2
     texts = lib.load_texts(by_task["2d-cuboid-rough"].id)
     assert len(texts) == 2 and all(t.startswith("Two robot dogs on rough terrain push") for t in texts), texts
+
+
+def test_a_stopped_call_counts_its_seconds_and_keeps_the_last_finished_state(uninterrupted, tmp_path):
+    """A call stopped mid-stage (SIGTERM's `StopRequested`, here a KeyboardInterrupt) adds its seconds to wall_s in
+    state.json, and only them: what the unfinished stage put in the state in memory (a route) is not written."""
+    import shutil
+
+    shutil.copytree(uninterrupted, tmp_path / "run")
+    before = json.loads((tmp_path / "run" / "state.json").read_text())
+    s = Stream(Stream.open(tmp_path / "run").cfg, tmp_path / "run", log=lambda *_: None)
+
+    def stopped_mid_stage(stages, t0):
+        s.state["routes"].append({"task": "unfinished", "source": None})
+        time.sleep(0.3)
+        raise KeyboardInterrupt
+
+    s._run_stages = stopped_mid_stage
+    with pytest.raises(KeyboardInterrupt):
+        s.run()
+    after = json.loads((tmp_path / "run" / "state.json").read_text())
+    assert after.pop("wall_s") - before.pop("wall_s") >= 0.3 and after == before
+
+
+def test_a_stage_names_every_card_it_ran_on(uninterrupted, tmp_path):
+    """A stage resumed on another machine names every card of its training and the one that evaluated it, and the
+    stream's `card` lists each card once."""
+    import shutil
+
+    from conquer_rl.train import card_name
+
+    shutil.copytree(uninterrupted, tmp_path / "run")
+    s = Stream(Stream.open(tmp_path / "run").cfg, tmp_path / "run", log=lambda *_: None)
+    (tmp_path / "run" / "stages" / "zz" / "train").mkdir(parents=True)
+    (tmp_path / "run" / "stages" / "zz" / "train" / "summary.json").write_text(json.dumps(
+        {"cards": [{"from_iteration": 0, "card": "NVIDIA H200"}, {"from_iteration": 150, "card": "NVIDIA H100"}]}))
+    s._commit("zz")
+    here = card_name("cpu")
+    assert s.state["stage_cards"]["zz"] == f"NVIDIA H200, NVIDIA H100, {here}"
+    card = json.loads((tmp_path / "run" / "summary.json").read_text())["card"]
+    assert card.split(", ").count(here) == 1 and {"NVIDIA H200", "NVIDIA H100"} <= set(card.split(", "))

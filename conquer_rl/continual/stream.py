@@ -216,12 +216,26 @@ class Stream:
         write_json(self.state_path, state)
         return state
 
+    def _stage_cards(self, stage: str) -> str:
+        """The cards a stage ran on: every card its training ran on (a stage resumed on another machine has several,
+        from its runs' `summary.json`) and this one, which evaluated it."""
+        cards = [c["card"] for p in sorted((self.out / "stages" / stage).glob("**/summary.json"))
+                 for c in json.loads(p.read_text()).get("cards", [])]
+        return ", ".join(dict.fromkeys(cards + [card_name(self.cfg.device)]))
+
+    def _save_wall_time(self) -> None:
+        """Add the seconds since the last record to `wall_s` in state.json, the rest of the file left as the last
+        finished stage wrote it (the state in memory may hold an unfinished stage's route or row)."""
+        on_disk = json.loads(self.state_path.read_text())
+        on_disk["wall_s"] += time.perf_counter() - self._wall_mark
+        write_json(self.state_path, on_disk)
+
     def _commit(self, stage: str) -> None:
         """Record a finished stage (and the wall time since the last record) in state.json, then summary.json, so a
         stream cut off in a later stage still reports the stages it finished."""
-        now = time.perf_counter()
         self.state["done"].append(stage)
-        self.state.setdefault("stage_cards", {})[stage] = card_name(self.cfg.device)
+        self.state.setdefault("stage_cards", {})[stage] = self._stage_cards(stage)
+        now = time.perf_counter()
         self.state["wall_s"] += now - self._wall_mark
         self._wall_mark = now
         write_json(self.state_path, self.state)
@@ -315,8 +329,9 @@ class Stream:
             self._open_pool().prepare(self.cfg.eval_episodes, self.cfg.eval_seed)
         try:
             self._run_stages(stages, t0)
-        except BaseException:
+        except BaseException:  # a SIGTERM'd stage (`StopRequested`) included: its seconds count in wall_s too
             self.close(finish=False)
+            self._save_wall_time()
             raise
         self.close()
         return self.write_summary()
@@ -623,7 +638,8 @@ class Stream:
         R = np.array(st["R"], dtype=float)
         b = np.array(st["b"] or [0.0] * len(cfg.tasks), dtype=float)
         summary = {"stream": cfg.stream, "method": cfg.method, "seed": cfg.seed, "budget": cfg.budget,
-                   "card": ", ".join(dict.fromkeys(st.get("stage_cards", {}).values())) or st["card"],
+                   "card": ", ".join(dict.fromkeys(c for v in st.get("stage_cards", {}).values()
+                                                   for c in v.split(", "))) or st["card"],
                    "stage_cards": st.get("stage_cards", {}), "task_ids": list(cfg.tasks), "R": st["R"],
                    "R_task_aware": st["R_task"],
                    "return_task_aware": st.get("return_task", []),
