@@ -619,7 +619,7 @@ def test_a_stopped_call_counts_its_seconds_and_keeps_the_last_finished_state(uni
 
     shutil.copytree(uninterrupted, tmp_path / "run")
     before = json.loads((tmp_path / "run" / "state.json").read_text())
-    s = Stream(Stream.open(tmp_path / "run").cfg, tmp_path / "run", log=lambda *_: None)
+    s = Stream.open(tmp_path / "run", log=lambda *_: None)
 
     def stopped_mid_stage(stages, t0):
         s.state["routes"].append({"task": "unfinished", "source": None})
@@ -641,7 +641,7 @@ def test_a_stage_names_every_card_it_ran_on(uninterrupted, tmp_path):
     from conquer_rl.train import card_name
 
     shutil.copytree(uninterrupted, tmp_path / "run")
-    s = Stream(Stream.open(tmp_path / "run").cfg, tmp_path / "run", log=lambda *_: None)
+    s = Stream.open(tmp_path / "run", log=lambda *_: None)
     (tmp_path / "run" / "stages" / "zz" / "train").mkdir(parents=True)
     (tmp_path / "run" / "stages" / "zz" / "train" / "summary.json").write_text(json.dumps(
         {"cards": [{"from_iteration": 0, "card": "NVIDIA H200"}, {"from_iteration": 150, "card": "NVIDIA H100"}]}))
