@@ -44,6 +44,8 @@ for p in run.glob("stages/*/init_skill.safetensors"):
         p.unlink()
 shutil.rmtree(run / "stages" / "routing", ignore_errors=True)
 PY
-tar cf "$OUT/$NAME.tar" -C "$(dirname "$RUN")" "$NAME"
+# one file from $OUT comes back only up to 16 MiB: the archive comes back in 15 MiB parts $NAME.tar.0, .1, ... (with
+# KCACHE=save's parts at most 8 files and 64 MiB in all); here: cat <files_at>/$NAME.tar.* | tar xf - -C results/gpu/
+tar cf - -C "$(dirname "$RUN")" "$NAME" | split -b 15M -d -a 1 - "$OUT/$NAME.tar."
 [ -n "${RUNS:-}" ] || rm -rf "$RUN"
 if [ "${KCACHE:-}" = save ]; then bash benchmarks/device_cache.sh save; fi

@@ -2,6 +2,7 @@
 saved on a device machine, and a stream's device call (with a stand-in interpreter) continues and prunes as the
 next call needs."""
 
+import io
 import os
 import pathlib
 import subprocess
@@ -79,8 +80,10 @@ def _gpu_stream_call(root, out, runs=None) -> dict:
         env["RUNS"] = str(runs)
     subprocess.run(["bash", "benchmarks/gpu_stream.sh", "s", "--stream", "x"], cwd=root, env=env, check=True,
                    capture_output=True, text=True)
-    with tarfile.open(out / "s.tar") as tar:
-        return {m.name: tar.extractfile(m).read().decode() for m in tar.getmembers() if m.isfile()}
+    parts = sorted(out.glob("s.tar.*"), key=lambda p: int(p.suffix[1:]))  # 15 MiB parts (16 MiB a file comes back)
+    assert [p.name for p in parts] == [f"s.tar.{i}" for i in range(len(parts))] and parts
+    with tarfile.open(fileobj=io.BytesIO(b"".join(p.read_bytes() for p in parts))) as tar:
+        return {m.name: tar.extractfile(m).read().decode(errors="replace") for m in tar.getmembers() if m.isfile()}
 
 
 def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resumes(tmp_path):
@@ -110,6 +113,10 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
     second = _gpu_stream_call(root, tmp_path / "out2", runs)
     assert second["s/evals.json"] == "{}" and second["s/calls.txt"] == "0 1 "
     assert sorted(k for k in second if k.startswith("s/stages/")) == ["s/stages/01-b/train/model_3.pt"]
+    big = os.urandom(20 << 20)  # a stream larger than one file that comes back: parts of 15 MiB that join to it
+    (root / "results" / "gpu" / "s" / "tfevents.bin").write_bytes(big)
     cold = _gpu_stream_call(root, tmp_path / "out3")  # no RUNS: from the repository's copy, nothing left behind
     assert cold["s/evals.json"] == "stale" and cold["s/calls.txt"] == "0 "
+    assert cold["s/tfevents.bin"] == big.decode(errors="replace")
+    assert [p.stat().st_size <= 15 << 20 for p in sorted((tmp_path / "out3").glob("s.tar.*"))] == [True, True]
     assert not (tmp_path / "out3" / "s").exists()
