@@ -17,6 +17,8 @@
 # (benchmarks/compact_log.py folds rsl-rl's console block; TensorBoard has every value) and only the unfinished stage
 # keeps a checkpoint (a finished stage's skill is its output).
 set -euo pipefail
+# the staged packages (benchmarks/device_unpack.py writes env.sh; a call without them fails on `No module named rsl_rl`)
+[ -f /tmp/gw/env.sh ] && source /tmp/gw/env.sh
 NAME=$1; shift
 python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || python3 -m pip install -q --no-deps -e .
 RUN="${RUNS:-$OUT}/$NAME"

@@ -4,6 +4,8 @@
 # checkpoint and summary. Commit what comes back to results/gpu/<NAME>, then call again to continue.
 #   bash benchmarks/gpu_train.sh NAME TOTAL_ITERATIONS [extra `conquer train` args...]
 set -euo pipefail
+# the staged packages (benchmarks/device_unpack.py writes env.sh; a call without them fails on `No module named rsl_rl`)
+[ -f /tmp/gw/env.sh ] && source /tmp/gw/env.sh
 NAME=$1; ITERS=$2; shift 2
 python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || python3 -m pip install -q --no-deps -e .
 RUN="$OUT/$NAME"
