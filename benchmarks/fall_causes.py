@@ -1,6 +1,7 @@
 """Why a trained Go2 skill's episodes end in a fall: per world, the first episode's end (success, fall, time-out)
 and, for a fall, which part of the `robot_falling` rule fired on that step (base contact, thigh contact, tilt
-beyond 60 degrees), with the step, the base's height above the terrain and its nose-down pitch then.
+beyond 60 degrees), with the step, the base's height above the terrain and its nose-down pitch then; and the
+nose-down pitch's quantiles over every control step of the first episodes (a gait's posture against a stumble).
 
     python benchmarks/fall_causes.py --task 1d-cube-rough --worlds 32 \
         --skill results/gpu/canonical14-conquer-s0/stages/01-1d-cube-rough/train/skill.safetensors \
@@ -37,6 +38,7 @@ def main():
     base = [names.index("base")]
     thighs = [i for i, b in enumerate(names) if b.endswith("_thigh")]
     first_end = [None] * E
+    pitches = []  # nose-down pitch (deg) of every robot of every world still in its first episode, per step
     obs = env.reset()
     t0 = time.perf_counter()
     for step in range(1, env.max_episode_steps + 1):
@@ -52,6 +54,8 @@ def main():
         height = (st.base_pos[..., 2] - env.scene.height_at(st.base_pos[..., :2])).min(-1).values
         x, y, z, w = st.base_quat.unbind(-1)  # xyzw; the body x axis' world z is 2 (xz - wy)
         pitch = torch.rad2deg(-torch.asin((2.0 * (x * z - w * y)).clamp(-1.0, 1.0))).max(-1).values
+        running = torch.tensor([e is None for e in first_end])
+        pitches.append(pitch[running])
         _, terminated, time_out, (done, success, fall, _, _), _ = env._evaluate_step()
         info = env._record_episode_ends(done, success, fall, time_out, torch.zeros_like(done))
         for w in torch.nonzero(done).flatten().tolist():
@@ -73,6 +77,9 @@ def main():
         "falls_with": {k: sum(e[k] for e in falls) for k in ("base_contact", "thigh_contact", "tilt")},
         "falls_by_thigh_contact_only": sum(e["thigh_contact"] and not e["base_contact"] and not e["tilt"] for e in falls),
         "fall_steps": sorted(e["step"] for e in falls),
+        "pitch_deg_p10_p50_p90": [round(float(v), 1) for v in torch.quantile(
+            torch.cat(pitches), torch.tensor([0.1, 0.5, 0.9]))],
+        "fall_pitch_deg": sorted(e["pitch_deg"] for e in falls),
         "worlds_detail": first_end,
     }
     print(json.dumps({k: v for k, v in summary.items() if k != "worlds_detail"}))
