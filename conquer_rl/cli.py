@@ -71,7 +71,7 @@ def _cmd_train(args) -> int:
         mappo = mappo.replace(learning_rate=args.lr)
     cfg = TrainConfig(tasks=tasks, mode=mode, num_envs=args.num_envs, iterations=args.iterations, seed=args.seed,
                       device=args.device, backbone=args.backbone, init_skill=args.init, eval_every=args.eval_every,
-                      eval_episodes=args.eval_episodes, eval_initial=args.eval_initial, mappo=mappo)
+                      eval_episodes=args.eval_episodes, eval_initial=args.eval_initial, init_std=args.init_std, mappo=mappo)
     out = args.out or f"runs/{'+'.join(tasks)}-{mode}-s{args.seed}"
     summary = train(cfg, out, resume=args.resume, compile=args.compile)
     keys = ("task", "mode", "card", "iterations", "env_steps", "env_steps_per_s", "collect_share", "final_sr",
@@ -200,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "everything; head: LocHead only (default: adapter with --backbone, else base)")
     tr.add_argument("--backbone", help="backbone.safetensors to train on (required unless --mode base)")
     tr.add_argument("--init", help="skill.safetensors to initialise the adapter from (transfer)")
+    tr.add_argument("--init-std", type=float, help="action std to start from, after --backbone/--init are loaded "
+                                                   "(default: theirs; a transfer inherits a shrunken std)")
     tr.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
     tr.add_argument("--iterations", type=int, default=500, help="PPO iterations (default 500, the paper's budget)")
     tr.add_argument("--rollout", type=int, help="steps per env per iteration (default 48, the paper's)")

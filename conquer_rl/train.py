@@ -55,6 +55,11 @@ class TrainConfig:
     eval_seed: int = 10_000
     eval_initial: bool = False
     """Also evaluate the policy before the first iteration (the untrained / transferred starting point)."""
+    init_std: float | None = None
+    """Action std (of each joint target, before the 0.25 action scale) the policy starts from, set after the backbone
+    and `init_skill` are loaded (None: keep theirs). A transfer inherits the retrieved skill's std, which shrinks
+    from stage to stage (stop 42's GPU stream: 0.17 at its first stage, 0.07 at its fifth); a larger one re-opens
+    exploration."""
     mappo: MappoConfig = field(default_factory=MappoConfig)
 
     def to_json(self) -> dict:
@@ -176,6 +181,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         load_backbone(cfg.backbone, actor, critic)
     if cfg.init_skill:
         load_skill(cfg.init_skill, actor, critic)
+    if cfg.init_std is not None:  # a checkpoint loaded below (resume) restores the trained std
+        with torch.no_grad():
+            actor.distribution.std_param.fill_(cfg.init_std)
     parent = backbone_hash(actor)
     compile = str(device).startswith("cuda") if compile is None else compile
     if compile:

@@ -156,6 +156,28 @@ def test_adapter_mode_needs_a_backbone_and_keeps_it_frozen(small_run, tmp_path):
     assert (tmp_path / "adapter" / "backbone.safetensors").read_bytes() == base
 
 
+def test_init_std_reopens_a_transferred_skills_exploration(small_run, tmp_path):
+    """`--init-std` replaces the std a transfer inherits (the retrieved skill's) before training starts; without it
+    the adapter starts from the skill's own std."""
+    from safetensors.torch import load_file
+
+    _, out, _ = small_run
+    inherited = load_file(str(out / "skill.safetensors"))["std"]
+    assert (inherited - 0.3).abs().min() > 0.2  # the base run's std is far from the one asked for below
+    for init_std, want in ((None, inherited), (0.3, torch.full_like(inherited, 0.3))):
+        cfg = TrainConfig(tasks=(TASK,), mode="adapter", num_envs=4, iterations=1, eval_episodes=0,
+                          backbone=str(out / "backbone.safetensors"), init_skill=str(out / "skill.safetensors"),
+                          init_std=init_std, mappo=SMALL)
+        run = tmp_path / f"std-{init_std}"
+        train(cfg, run)
+        std = load_file(str(run / "skill.safetensors"))["std"]  # after one iteration: moved by at most a few 1e-3
+        assert torch.allclose(std, want, atol=0.02), (init_std, std, want)
+    cli(["train", "--task", TASK, "--mode", "adapter", "--backbone", str(out / "backbone.safetensors"), "--init",
+         str(out / "skill.safetensors"), "--init-std", "0.3", "--num-envs", "4", "--iterations", "1",
+         "--eval-episodes", "0", "--rollout", "8", "--out", str(tmp_path / "cli")])
+    assert json.loads((tmp_path / "cli" / "config.json").read_text())["init_std"] == 0.3
+
+
 def test_wilson_interval():
     lo, hi = wilson_interval(64, 128)
     assert lo < 0.5 < hi and abs((lo + hi) / 2 - 0.5) < 1e-9
