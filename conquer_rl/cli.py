@@ -143,7 +143,7 @@ def stream_config(args):
                        eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo,
                        resume_within_stage=device.startswith("cuda"),
                        eval_workers=args.eval_workers or default_eval_workers(device, len(tasks)),
-                       eval_stall_s=args.eval_stall or StreamConfig.eval_stall_s)
+                       eval_stall_s=args.eval_stall or StreamConfig.eval_stall_s, stage_init_std=args.stage_init_std)
     return cfg
 
 
@@ -256,6 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
     st.add_argument("--eval-workers", type=int, help="processes evaluating a row of R at once (default: 1 on CPU; "
                                                      "on a GPU one per task, up to the cores less 2)")
+    st.add_argument("--stage-init-std", type=float, help="action std every task stage starts from (default: the "
+                                                         "retrieved skill's; see conquer train --init-std)")
     st.add_argument("--eval-stall", type=float,
                     help="seconds the eval workers may go without finishing an evaluation or an env build before the "
                          "stream stops them and evaluates in its own process (default 300)")

@@ -225,6 +225,25 @@ def test_the_committed_gpu_stream_resumes_with_its_documented_command(tmp_path):
     assert s.cfg.base_tasks == ("1d-cube-flat", "2d-cuboid-flat", "3d-cuboid-flat")
     with pytest.raises(ValueError, match="budget was 500, now 400"):
         Stream(stream_config(build_parser().parse_args(args + ["--budget", "400"])), tmp_path / "run")
+    with pytest.raises(ValueError, match="stage_init_std was None, now 0.3"):
+        Stream(stream_config(build_parser().parse_args(args + ["--stage-init-std", "0.3"])), tmp_path / "run")
+
+
+def test_stage_init_std_starts_every_task_stage_from_that_std(tmp_path):
+    """`--stage-init-std`: each task stage's training starts from the given action std (recorded in its config)
+    instead of the retrieved skill's; after its iteration the skill's std is still close to it."""
+    from safetensors.torch import load_file
+
+    cfg = config(budget=1)
+    cfg.stage_init_std = 0.3
+    Stream(cfg, tmp_path / "s").run()
+    for k, task in enumerate(TASKS):
+        train_dir = tmp_path / "s" / "stages" / f"{k:02d}-{task}" / "train"
+        assert json.loads((train_dir / "config.json").read_text())["init_std"] == 0.3
+        std = load_file(str(train_dir / "skill.safetensors"))["std"]
+        assert torch.allclose(std, torch.full_like(std, 0.3), atol=0.02), std
+    base = json.loads((tmp_path / "s" / "stages" / "base" / "config.json").read_text())
+    assert base["init_std"] is None  # theta's own training keeps rsl-rl's initial std
 
 
 def test_finetune_is_measured(tmp_path):

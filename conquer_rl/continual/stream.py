@@ -118,6 +118,9 @@ class StreamConfig:
     compiles included) before the stream takes it for hung: it stops the workers and evaluates the rest in its own
     process. A hung worker then costs one stall instead of the call, where the call's limit leaves room for it
     (gpu_stream.sh's default LIMIT is 480 s; shorter calls want a shorter stall). Speed only."""
+    stage_init_std: float | None = None
+    """Action std every task stage's policy starts from (`TrainConfig.init_std`; None: the retrieved skill's, or the
+    backbone's for a fresh adapter)."""
     mappo: MappoConfig = field(default_factory=MappoConfig)
 
     def to_json(self) -> dict:
@@ -355,13 +358,13 @@ class Stream:
                              len(stages) - len(self.state["done"]))
             self.log(f"[stream] finished {stage}; ETA {eta:.0f} s")
 
-    def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None) -> TrainConfig:
+    def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None, init_std=None) -> TrainConfig:
         # the stream evaluates every skill itself (eval_episodes=0); a stage that may be resumed on a GPU writes its
         # summary at every checkpoint, so the throughput of a stage spread over several calls is complete
         chunk = self.cfg.mappo.save_interval if self.cfg.resume_within_stage else 0
         return TrainConfig(tasks=tuple(tasks), mode=mode, num_envs=self.cfg.num_envs, iterations=iterations,
                            seed=self.cfg.seed, device=self.cfg.device, backbone=backbone, init_skill=init,
-                           eval_every=chunk, eval_episodes=0, mappo=self.cfg.mappo)
+                           eval_every=chunk, eval_episodes=0, init_std=init_std, mappo=self.cfg.mappo)
 
     def _base_stage(self) -> None:
         d = self._begin("base")
@@ -488,7 +491,7 @@ class Stream:
         task = self.cfg.tasks[i]
         d = self._begin(f"{i:02d}-{task}")
         init, route = self._init_skill(i, d)
-        cfg = self._train_cfg([task], self.mode, self.cfg.budget, self.backbone, init)
+        cfg = self._train_cfg([task], self.mode, self.cfg.budget, self.backbone, init, self.cfg.stage_init_std)
         ewc = self._ewc_penalty() if self.cfg.method == "ewc" else None
         train(cfg, d / "train", log=self.log, regularizer=ewc, resume=self._resumable(d / "train"),
               copy_backbone=False)
