@@ -7,7 +7,7 @@
 # BUDGET=120 sets the adapter iterations per task (docs/cpu_streams.md, "CPU budget study": ~11 min per conquer run), METHODS and
 # SEEDS choose a subset, e.g. BUDGET=120 METHODS="conquer scratch" bash examples/point_mini_baselines.sh runs/b120;
 # STREAM picks another stream, e.g. the 14-task routing pair of docs/cpu_streams.md (~24-48 min per run on 2 cores):
-#   STREAM=canonical14-point-mini METHODS="conquer random" SEEDS="0 1 2 3 4 5 6 7 8 9 10 11 12" bash examples/point_mini_baselines.sh runs/c14
+#   STREAM=canonical14-point-mini METHODS="conquer random" SEEDS="0 1 2 3 4 5 6 7 8 9 10 11 12 13" bash examples/point_mini_baselines.sh runs/c14
 set -euo pipefail
 RUNS=${1:-runs/point-mini}; REPORT=${2:-$RUNS/report}
 for s in ${SEEDS:-0 1 2}; do  # seed by seed: a cut-short sweep still has every method on its finished seeds
