@@ -10,7 +10,6 @@ nose-down pitch's quantiles over every control step of the first episodes (a gai
 
 import argparse
 import json
-import math
 import time
 
 import torch
@@ -47,17 +46,17 @@ def main():
         env._actuate(actions)  # step() in its parts, to read the rule's inputs of this step
         tf = env.sim.terrain_forces().norm(dim=-1)  # (E, n, bodies) N
         st = env._gather()
-        qx, qy = st.base_quat[..., 0], st.base_quat[..., 1]
-        tilted = (2.0 * (qx * qx + qy * qy) - 1.0 > -math.cos(term.MAX_TILT)).any(-1)
-        base_touch = (tf[..., base] > term.CONTACT_FORCE_THRESHOLD).any(-1).any(-1)
-        thigh_touch = (tf[..., thighs] > term.CONTACT_FORCE_THRESHOLD).any(-1).any(-1)
+        tilted = term.tilted(term.projected_gravity_z(st.base_quat)).any(-1)  # the parts of term.fallen
+        base_touch = term.touching(tf[..., base]).any(-1)
+        thigh_touch = term.touching(tf[..., thighs]).any(-1)
         height = (st.base_pos[..., 2] - env.scene.height_at(st.base_pos[..., :2])).min(-1).values
         x, y, z, w = st.base_quat.unbind(-1)  # xyzw; the body x axis' world z is 2 (xz - wy)
         pitch = torch.rad2deg(-torch.asin((2.0 * (x * z - w * y)).clamp(-1.0, 1.0))).max(-1).values
         running = torch.tensor([e is None for e in first_end])
         pitches.append(pitch[running])
-        _, terminated, time_out, (done, success, fall, _, _), _ = env._evaluate_step()
-        info = env._record_episode_ends(done, success, fall, time_out, torch.zeros_like(done))
+        ends = env._evaluate_step()[3]
+        info = env._record_episode_ends(*ends)
+        done, success, fall = ends[:3]
         for w in torch.nonzero(done).flatten().tolist():
             if first_end[w] is None:
                 end = "success" if success[w] else "fall" if fall[w] else "time_out"

@@ -387,9 +387,7 @@ class PushEnv:
         else:
             illegal = st.base_pos.new_zeros(E, n, 0)
             contact = self.feet_contact
-        qx, qy = st.base_quat[..., 0], st.base_quat[..., 1]
-        g_z = 2.0 * (qx * qx + qy * qy) - 1.0  # z of the projected gravity (-1 upright), closed form of R^T (0, 0, -1)
-        fall = term.fallen(illegal, g_z) & ~success
+        fall = term.fallen(illegal, term.projected_gravity_z(st.base_quat)) & ~success
         time_out = (self.episode_step >= self.max_episode_steps) & ~success & ~fall
         nonfinite = self.sim.nonfinite_worlds()
 

@@ -29,9 +29,24 @@ def success(counter: torch.Tensor, hold_steps: int) -> torch.Tensor:
     return counter >= hold_steps
 
 
+def projected_gravity_z(base_quat: torch.Tensor) -> torch.Tensor:
+    """(..., ) z of gravity in the base frame (-1 upright) from xyzw quaternions (..., 4): the closed form of
+    R^T (0, 0, -1)."""
+    qx, qy = base_quat[..., 0], base_quat[..., 1]
+    return 2.0 * (qx * qx + qy * qy) - 1.0
+
+
+def touching(illegal_contact_force: torch.Tensor) -> torch.Tensor:
+    """(E, n) a robot's base or a thigh touches the terrain: `illegal_contact_force` (E, n, k) force norms (N)."""
+    return (illegal_contact_force > CONTACT_FORCE_THRESHOLD).any(dim=-1)
+
+
+def tilted(projected_gravity_z: torch.Tensor) -> torch.Tensor:
+    """(E, n) a robot's base tilts more than `MAX_TILT` from upright."""
+    return projected_gravity_z > -math.cos(MAX_TILT)
+
+
 def fallen(illegal_contact_force: torch.Tensor, projected_gravity_z: torch.Tensor) -> torch.Tensor:
     """(E,) any robot fell. `illegal_contact_force` (E, n, k) terrain force norms on base/thighs (N);
     `projected_gravity_z` (E, n): -1 when upright."""
-    touch = (illegal_contact_force > CONTACT_FORCE_THRESHOLD).any(dim=-1)
-    tilted = projected_gravity_z > -math.cos(MAX_TILT)
-    return (touch | tilted).any(dim=-1)
+    return (touching(illegal_contact_force) | tilted(projected_gravity_z)).any(dim=-1)
