@@ -153,7 +153,7 @@ def _cmd_stream(args) -> int:
     quiet_warp()
     cfg = stream_config(args)
     out = args.out or f"runs/stream-{cfg.stream.replace('/', '_')}-{args.method}-s{args.seed}"
-    summary = Stream(cfg, out).run()
+    summary = Stream(cfg, out, base_from=args.base_from).run()
     print(format_table(summary))
     print(f"\nsummary: {out}/summary.json   library: {out}/library   report: conquer report {out}")
     return 0
@@ -252,6 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--base-init", help="backbone.safetensors that base training of theta starts from, or "
                                         "'none' (default: a fresh theta; the shipped point-mini backbone for "
                                         "point-mini streams)")
+    st.add_argument("--base-from", metavar="DIR",
+                    help="take theta, the base skill and b from the finished base stage of the stream run in DIR "
+                         "instead of training them (same --base-init, --base-iterations, --seed and PPO settings)")
     st.add_argument("--num-envs", type=int, help="worlds per task (default: the task's own count)")
     st.add_argument("--eval-episodes", type=int, help="episodes per R entry (default 128; 32 for point-mini)")
     st.add_argument("--eval-workers", type=int, help="processes evaluating a row of R at once (default: 1 on CPU; "

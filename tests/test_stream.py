@@ -484,6 +484,38 @@ def test_zero_base_iterations_take_the_init_backbone_unchanged(uninterrupted, tm
         Stream(dataclasses.replace(config(), base_iterations=0), tmp_path / "refused")
 
 
+def test_base_from_takes_another_runs_base_stage_without_training_or_simulating(uninterrupted, tmp_path,
+                                                                                  monkeypatch):
+    """`--base-from`: a stream that differs from a finished one only after the base stage (here `stage_init_std`)
+    takes its theta bit for bit and its b from the memo (no base training, no simulation); a source whose base
+    settings differ, or that has no finished base stage, is refused."""
+    import dataclasses
+
+    import conquer_rl.continual.stream as stream_mod
+    from conquer_rl.skills import BACKBONE_FORMAT
+
+    def forbidden(*a, **k):
+        raise AssertionError("--base-from must not train or simulate the base stage")
+
+    monkeypatch.setattr(stream_mod, "train", forbidden)
+    monkeypatch.setattr(stream_mod, "evaluate_skill", forbidden)
+    src = json.loads((uninterrupted / "state.json").read_text())
+    same_base = dataclasses.replace(config(), base_init=src["config"]["base_init"])  # the CLI's shipped backbone
+    s = Stream(dataclasses.replace(same_base, stage_init_std=0.3), tmp_path / "fork", base_from=uninterrupted)
+    s._base_stage()
+    s._commit("base")
+    assert s.state["b"] == src["b"] and s.state["base_from"] == str(uninterrupted)
+    a = read_artifact(uninterrupted / src["backbone"], BACKBONE_FORMAT)[0]
+    b = read_artifact(s.backbone, BACKBONE_FORMAT)[0]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert not list((tmp_path / "fork" / "stages" / "base").glob("model_*.pt"))
+    with pytest.raises(ValueError, match="seed was 3, now 4"):
+        Stream(dataclasses.replace(same_base, seed=4), tmp_path / "other-seed", base_from=uninterrupted)._base_stage()
+    fresh = Stream(config(), tmp_path / "unfinished")  # a run whose base stage has not finished
+    with pytest.raises(ValueError, match="not finished"):
+        Stream(config(), tmp_path / "from-unfinished", base_from=fresh.out)._base_stage()
+
+
 def test_gpu_style_stage_writes_its_summary_at_every_checkpoint(tmp_path, monkeypatch):
     """With `resume_within_stage` (GPU streams) a stage's training is chunked at its checkpoints, so a stage spread
     over several device calls keeps complete timing in its summary."""

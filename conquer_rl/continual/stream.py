@@ -138,6 +138,10 @@ def _comparable(config: dict) -> dict:
     return c
 
 
+BASE_SETTINGS = ("base_tasks", "base_iterations", "base_init", "seed", "num_envs", "mappo")
+"""The config keys a base stage depends on: `--base-from` takes another run's base stage only where they agree."""
+
+
 def _content_digest(path, fmt: str) -> str:
     """16 hex of the content hash of an artifact's tensors (checked against them on reading). Not of the file's
     bytes: safetensors writes its metadata in a random order, so a skill file rewritten from the library (a routing
@@ -161,12 +165,13 @@ def default_base_tasks(tasks) -> tuple[str, ...]:
 class Stream:
     """One resumable stream run in `out`."""
 
-    def __init__(self, cfg: StreamConfig, out, log=print):
+    def __init__(self, cfg: StreamConfig, out, log=print, base_from=None):
         if cfg.method not in METHODS:
             raise ValueError(f"--method {cfg.method!r}: use one of {sorted(METHODS)}")
         if cfg.base_iterations == 0 and not cfg.base_init:
             raise ValueError("--base-iterations 0 uses the --base-init backbone as theta unchanged: pass --base-init")
         self.cfg, self.out, self.log = cfg, Path(out).resolve(), log
+        self.base_from = None if base_from is None else Path(base_from)
         self.mode, self.init_rule, self.routing = METHODS[cfg.method]
         if not cfg.base_tasks:
             from conquer_sim.tasks import is_point_mini
@@ -368,13 +373,49 @@ class Stream:
 
     def _base_stage(self) -> None:
         d = self._begin("base")
-        train(self._train_cfg(self.cfg.base_tasks, "base", self.cfg.base_iterations, self.cfg.base_init), d,
-              log=self.log, resume=self._resumable(d))
+        if self.base_from is not None:
+            src_evals = self._take_base(d)
+        else:
+            train(self._train_cfg(self.cfg.base_tasks, "base", self.cfg.base_iterations, self.cfg.base_init), d,
+                  log=self.log, resume=self._resumable(d))
         self.state["backbone"] = self._rel(d / "backbone.safetensors")
         self.state["base_skill"] = self._rel(d / "skill.safetensors")
+        if self.base_from is not None:  # the source's memo of the base skill: b without re-simulating it
+            self._adopt_evals(src_evals, [(str(d / "skill.safetensors"), t) for t in self.cfg.tasks])
         base_skill = self._abs(self.state["base_skill"])
         self.evaluate_many([(base_skill, t) for t in self.cfg.tasks])
         self.state["b"] = [self.success_rate(base_skill, t) for t in self.cfg.tasks]
+
+    def _take_base(self, d: Path) -> dict:
+        """Copy another stream run's finished base stage (`--base-from`) into `d` instead of training theta: streams
+        that differ only after the base stage (another method, `stage_init_std`, budget) then share theta and b, and
+        a GPU stream started over skips the base training it already paid for. Refused unless the source finished
+        its base stage with the settings that stage depends on (`BASE_SETTINGS`). Returns the source's memo."""
+        src = self.base_from  # recorded as given (a path in the checkout moves with the run)
+        if not (src / "state.json").is_file():
+            raise FileNotFoundError(f"--base-from {src}: no stream run there (no state.json)")
+        src_state = json.loads((src / "state.json").read_text())
+        if "base" not in src_state["done"]:
+            raise ValueError(f"--base-from {src}: its base stage is not finished")
+        theirs, mine = _comparable(src_state["config"]), _comparable(self.cfg.to_json())
+        differ = {k: (theirs.get(k), mine.get(k)) for k in BASE_SETTINGS if theirs.get(k) != mine.get(k)}
+        if differ:
+            raise ValueError(f"--base-from {src}: its base stage was made with other settings: "
+                             + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in differ.items())
+                             + " (pass the same ones)")
+        shutil.copytree(src / "stages" / "base", d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("model_*.pt"))
+        self.state["base_from"] = str(src)
+        self.log(f"[stream] base stage taken from {src} (theta and the base skill; no base training)")
+        evals = src / "evals.json"
+        return json.loads(evals.read_text()) if evals.is_file() else {}
+
+    def _adopt_evals(self, src_evals: dict, pairs) -> None:
+        """Memo entries of `pairs` that another run measured (keys are content digests, so they hold here too)."""
+        for skill, task in pairs:
+            key = self._eval_key(skill, task)
+            if key in src_evals and key not in self._evals:
+                self._evals[key] = {**src_evals[key], "skill": self._rel(skill)}
+        write_json(self._evals_path, self._evals)
 
     def success_rate(self, skill: str, task: str, facts: bool = False):
         """SR of a skill on a task (fixed evaluation seed); the mean return goes to `self._last_return`.
