@@ -229,6 +229,28 @@ def test_the_committed_gpu_stream_resumes_with_its_documented_command(tmp_path):
         Stream(stream_config(build_parser().parse_args(args + ["--stage-init-std", "0.3"])), tmp_path / "run")
 
 
+def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monkeypatch):
+    """The README's command for the stream started over with `--stage-init-std 0.3` takes the committed stream's
+    base stage (`--base-from`) on its first device call: the base settings agree, so theta is copied and b read from
+    the committed memo, with no training and no simulation."""
+    import conquer_rl.continual.stream as stream_mod
+    from conquer_rl.cli import build_parser, stream_config
+
+    def forbidden(*a, **k):
+        raise AssertionError("the restarted stream must take the committed base stage, not train or simulate it")
+
+    monkeypatch.setattr(stream_mod, "train", forbidden)
+    monkeypatch.setattr(stream_mod, "evaluate_skill", forbidden)
+    cmd = re.search(r"`RUNS=\S+ LIMIT=\d+ bash benchmarks/gpu_stream.sh canonical14-conquer-std03-s0 ([^`]+)`",
+                    (GPU_STREAM.parents[2] / "README.md").read_text()).group(1)
+    args = build_parser().parse_args(("stream --device cuda " + cmd).split())
+    assert args.stage_init_std == 0.3
+    s = Stream(stream_config(args), tmp_path / "restarted", log=lambda *_: None,
+               base_from=GPU_STREAM.parents[2] / args.base_from)
+    s._base_stage()
+    assert s.state["b"] == json.loads((GPU_STREAM / "state.json").read_text())["b"]
+
+
 def test_stage_init_std_starts_every_task_stage_from_that_std(tmp_path):
     """`--stage-init-std`: each task stage's training starts from the given action std (recorded in its config)
     instead of the retrieved skill's; after its iteration the skill's std is still close to it."""
