@@ -26,9 +26,11 @@ LIMIT=${LIMIT:-480}
 if [ -d "$RUN" ] && [ -n "${RUNS:-}" ]; then echo "continuing $RUN (kept on this machine by an earlier call)"
 else mkdir -p "$RUN"; [ -d "results/gpu/$NAME" ] && cp -r "results/gpu/$NAME/." "$RUN/"; fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+before=$( ([ -f "$RUN/stream.log" ] && wc -l < "$RUN/stream.log") || echo 0)  # the log holds every earlier call's lines: show this call's only
 timeout -k 45 "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
   | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model" | python3 benchmarks/compact_log.py >> "$RUN/stream.log" || true
-grep -E "^\[(stream|eval|train)\]|^resuming|Error|error" "$RUN/stream.log" | tail -30 || true  # no match must not end the call before its archive is written
+tail -n +"$((before + 1))" "$RUN/stream.log" | grep -E "^\[(stream|eval|train)\]|^resuming|Error|error" | tail -30 \
+  || true  # no match must not end the call before its archive is written
 # what a resumed stream needs and the results keep, no more (the device tool returns a limited size, and the results
 # are carried with every later call): the newest checkpoint of the unfinished stage only, no copy of a retrieved
 # skill once its stage is finished, no stages/routing/ (the stream regenerates those files byte for byte)

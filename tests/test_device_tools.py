@@ -70,7 +70,8 @@ os.execv({python!r}, [{python!r}] + sys.argv[1:])
 
 
 def _gpu_stream_call(root, out, runs=None) -> dict:
-    """One `gpu_stream.sh` call in `root` with the stand-in python3; {archive member: text} of the archive it wrote."""
+    """One `gpu_stream.sh` call in `root` with the stand-in python3: {archive member: text} of the archive it wrote,
+    and its printout under "stdout"."""
     import tarfile
 
     out.mkdir()
@@ -78,12 +79,13 @@ def _gpu_stream_call(root, out, runs=None) -> dict:
     env.pop("RUNS", None)
     if runs:
         env["RUNS"] = str(runs)
-    subprocess.run(["bash", "benchmarks/gpu_stream.sh", "s", "--stream", "x"], cwd=root, env=env, check=True,
-                   capture_output=True, text=True)
+    done = subprocess.run(["bash", "benchmarks/gpu_stream.sh", "s", "--stream", "x"], cwd=root, env=env, check=True,
+                          capture_output=True, text=True)
     parts = sorted(out.glob("s.tar.*"), key=lambda p: int(p.suffix[1:]))  # 15 MiB parts (16 MiB a file comes back)
     assert [p.name for p in parts] == [f"s.tar.{i}" for i in range(len(parts))] and parts
     with tarfile.open(fileobj=io.BytesIO(b"".join(p.read_bytes() for p in parts))) as tar:
-        return {m.name: tar.extractfile(m).read().decode(errors="replace") for m in tar.getmembers() if m.isfile()}
+        members = {m.name: tar.extractfile(m).read().decode(errors="replace") for m in tar.getmembers() if m.isfile()}
+    return {**members, "stdout": done.stdout}
 
 
 def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resumes(tmp_path):
@@ -112,6 +114,9 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
     (root / "results" / "gpu" / "s" / "evals.json").write_text("stale")  # a warm machine's copy wins
     second = _gpu_stream_call(root, tmp_path / "out2", runs)
     assert second["s/evals.json"] == "{}" and second["s/calls.txt"] == "0 1 "
+    # a call shows its own log lines only (at stop 43 an earlier call's lines read as stages run again)
+    assert "[stream] call 0" in first["stdout"]
+    assert "[stream] call 1" in second["stdout"] and "[stream] call 0" not in second["stdout"]
     assert sorted(k for k in second if k.startswith("s/stages/")) == ["s/stages/01-b/train/model_3.pt"]
     big = os.urandom(20 << 20)  # a stream larger than one file that comes back: parts of 15 MiB that join to it
     (root / "results" / "gpu" / "s" / "tfevents.bin").write_bytes(big)
