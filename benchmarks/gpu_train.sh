@@ -17,9 +17,11 @@ if [ -f "results/gpu/$NAME/config.json" ]; then
   RESUME="--resume"
 fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+before=$( ([ -f "$RUN/train.log" ] && wc -l < "$RUN/train.log") || echo 0)  # earlier calls' lines are not this call's
 timeout "$LIMIT" python3 -m conquer_rl.cli train --device cuda --iterations "$ITERS" --out "$RUN" $RESUME "$@" 2>&1 \
   | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model" >> "$RUN/train.log" || true
-grep -E "^\[(eval|train)\]|resuming|Error|error" "$RUN/train.log" | tail -20 || true  # no match (no evaluation) must not end the call before its archive
-tail -c 600 "$RUN/train.log"
+tail -n +"$((before + 1))" "$RUN/train.log" | grep -E "^\[(eval|train)\]|resuming|Error|error" | tail -20 \
+  || true  # no match (no evaluation) must not end the call before its archive
+tail -n +"$((before + 1))" "$RUN/train.log" | tail -c 600
 # one archive: the device tool returns a limited number of files per call
 tar cf "$OUT/$NAME.tar" -C "$OUT" "$NAME" && rm -rf "$RUN"

@@ -125,3 +125,48 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
     assert cold["s/tfevents.bin"] == big.decode(errors="replace")
     assert [p.stat().st_size <= 15 << 20 for p in sorted((tmp_path / "out3").glob("s.tar.*"))] == [True, True]
     assert not (tmp_path / "out3" / "s").exists()
+
+
+_FAKE_TRAIN_PYTHON = """#!{python}
+# python3 of a device call, in miniature: pip is a no-op and `-m conquer_rl.cli train` logs which call it is
+import os, pathlib, sys
+if sys.argv[1:3] == ["-m", "pip"]:
+    sys.exit(0)
+if sys.argv[1:3] == ["-m", "conquer_rl.cli"]:
+    run = pathlib.Path(sys.argv[sys.argv.index("--out") + 1])
+    resumed = "--resume" in sys.argv
+    (run / "config.json").write_text("{{}}")
+    print(f"[train] call {{'resumed' if resumed else 'first'}}")
+    sys.exit(0)
+os.execv({python!r}, [{python!r}] + sys.argv[1:])
+"""
+
+
+def test_gpu_train_call_resumes_from_the_repository_and_shows_its_own_lines(tmp_path):
+    """`benchmarks/gpu_train.sh`: a run committed under results/gpu/NAME is resumed (`--resume`) from there, and a call
+    prints its own train.log lines only, not those of the calls before it (the log is carried and appended)."""
+    import tarfile
+
+    root = tmp_path / "repo"
+    (root / "benchmarks").mkdir(parents=True)
+    (root / "benchmarks" / "gpu_train.sh").write_bytes((ROOT / "benchmarks" / "gpu_train.sh").read_bytes())
+    stub = root / "stub"
+    stub.mkdir()
+    (stub / "python3").write_text(_FAKE_TRAIN_PYTHON.format(python=sys.executable))
+    (stub / "nvidia-smi").write_text("#!/bin/sh\necho 'NVIDIA H100 80GB HBM3, 81559 MiB'\n")
+    for f in stub.iterdir():
+        f.chmod(0o755)
+    printed = []
+    for k in range(2):
+        out = tmp_path / f"out{k}"
+        out.mkdir()
+        env = {**os.environ, "PATH": f"{stub}:{os.environ['PATH']}", "OUT": str(out), "LIMIT": "30"}
+        done = subprocess.run(["bash", "benchmarks/gpu_train.sh", "r", "10", "--task", "x"], cwd=root, env=env,
+                              check=True, capture_output=True, text=True)
+        printed.append(done.stdout)
+        with tarfile.open(out / "r.tar") as tar:  # what the next call carries: the committed run
+            tar.extractall(root / "results" / "gpu")
+    assert "[train] call first" in printed[0]
+    assert "[train] call resumed" in printed[1] and "[train] call first" not in printed[1]
+    log = (root / "results" / "gpu" / "r" / "train.log").read_text()
+    assert log.splitlines() == ["[train] call first", "[train] call resumed"]
