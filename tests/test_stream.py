@@ -533,6 +533,11 @@ def test_base_from_takes_another_runs_base_stage_without_training_or_simulating(
     assert not list((tmp_path / "fork" / "stages" / "base").glob("model_*.pt"))
     with pytest.raises(ValueError, match="seed was 3, now 4"):
         Stream(dataclasses.replace(same_base, seed=4), tmp_path / "other-seed", base_from=uninterrupted)._base_stage()
+    measured = []  # from a run on another kind of device, b is measured again (its memo does not know the device)
+    monkeypatch.setattr(Stream, "success_rate", lambda self, skill, task: measured.append(task) or 0.0)
+    on_gpu = Stream(dataclasses.replace(same_base, device="cuda"), tmp_path / "on-gpu", base_from=uninterrupted)
+    on_gpu._base_stage()
+    assert set(measured) == set(TASKS) and not on_gpu._evals
     fresh = Stream(config(), tmp_path / "unfinished")  # a run whose base stage has not finished
     with pytest.raises(ValueError, match="not finished"):
         Stream(config(), tmp_path / "from-unfinished", base_from=fresh.out)._base_stage()

@@ -407,6 +407,9 @@ class Stream:
         self.state["base_from"] = str(src)
         self.log(f"[stream] base stage taken from {src} (theta and the base skill; no base training)")
         evals = src / "evals.json"
+        if src_state["config"]["device"].split(":")[0] != self.cfg.device.split(":")[0]:
+            self.log("[stream] its evaluations ran on another kind of device: b is measured again here")
+            return {}  # a CUDA and a CPU simulation of the same episodes differ; the memo does not know the device
         return json.loads(evals.read_text()) if evals.is_file() else {}
 
     def _adopt_evals(self, src_evals: dict, pairs) -> None:
