@@ -32,22 +32,8 @@ timeout -k 45 "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RU
 tail -n +"$((before + 1))" "$RUN/stream.log" | grep -E "^\[(stream|eval|train)\]|^resuming|Error|error" | tail -30 \
   || true  # no match must not end the call before its archive is written
 # what a resumed stream needs and the results keep, no more (the device tool returns a limited size, and the results
-# are carried with every later call): the newest checkpoint of the unfinished stage only, no copy of a retrieved
-# skill once its stage is finished, no stages/routing/ (the stream regenerates those files byte for byte)
-python3 - "$RUN" <<'PY'
-import json, pathlib, re, shutil, sys
-run = pathlib.Path(sys.argv[1])
-done = set(json.loads((run / "state.json").read_text())["done"]) if (run / "state.json").is_file() else set()
-for d in {p.parent for p in run.rglob("model_*.pt")}:
-    cks = sorted(d.glob("model_*.pt"), key=lambda p: int(re.findall(r"\d+", p.name)[0]))
-    finished = d.relative_to(run).parts[1] in done if d.relative_to(run).parts[0] == "stages" else False
-    for p in cks if finished else cks[:-1]:
-        p.unlink()
-for p in run.glob("stages/*/init_skill.safetensors"):
-    if p.parent.name in done:
-        p.unlink()
-shutil.rmtree(run / "stages" / "routing", ignore_errors=True)
-PY
+# are carried with every later call): benchmarks/compact_stream.py
+python3 benchmarks/compact_stream.py "$RUN"
 # one file from $OUT comes back only up to 16 MiB: the archive comes back in 15 MiB parts $NAME.tar.0, .1, ... (with
 # KCACHE=save's parts at most 8 files and 64 MiB in all); here: cat <files_at>/$NAME.tar.* | tar xf - -C results/gpu/
 tar cf - -C "$(dirname "$RUN")" "$NAME" | split -b 15M -d -a 1 - "$OUT/$NAME.tar."

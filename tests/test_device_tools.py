@@ -7,6 +7,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import tarfile
 
 import warp as wp
 
@@ -54,6 +55,8 @@ if sys.argv[1:3] == ["-m", "conquer_rl.cli"]:
     for d in ("stages/00-a/train", "stages/01-b/train", "stages/routing"):
         (run / d).mkdir(parents=True, exist_ok=True)
     (run / "stages/00-a/train/model_9.pt").write_text("finished stage")
+    (run / f"stages/00-a/train/events.out.tfevents.{{n}}").write_text(f"finished stage's events, call {{n}}")
+    (run / f"stages/01-b/train/events.out.tfevents.{{n}}").write_text(f"unfinished stage's events, call {{n}}")
     (run / "stages/00-a/init_skill.safetensors").write_text("retrieved skill")
     (run / "stages/routing/r.safetensors").write_text("regenerated")
     for it in (2 * n, 2 * n + 1):
@@ -72,8 +75,6 @@ os.execv({python!r}, [{python!r}] + sys.argv[1:])
 def _gpu_stream_call(root, out, runs=None) -> dict:
     """One `gpu_stream.sh` call in `root` with the stand-in python3: {archive member: text} of the archive it wrote,
     and its printout under "stdout"."""
-    import tarfile
-
     out.mkdir()
     env = {**os.environ, "PATH": f"{root / 'stub'}:{os.environ['PATH']}", "OUT": str(out), "LIMIT": "30"}
     env.pop("RUNS", None)
@@ -94,7 +95,7 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
     checkpoint or retrieved-skill copy of a finished stage and no routing files, and its log one line per iteration."""
     root = tmp_path / "repo"
     (root / "benchmarks").mkdir(parents=True)
-    for script in ("gpu_stream.sh", "compact_log.py"):
+    for script in ("gpu_stream.sh", "compact_log.py", "compact_stream.py"):
         (root / "benchmarks" / script).write_bytes((ROOT / "benchmarks" / script).read_bytes())
     (root / "results" / "gpu" / "s").mkdir(parents=True)
     (root / "results" / "gpu" / "s" / "evals.json").write_text("{}")
@@ -107,7 +108,9 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
     runs = tmp_path / "runs"
     first = _gpu_stream_call(root, tmp_path / "out1", runs)
     assert first["s/evals.json"] == "{}" and first["s/calls.txt"] == "0 "
-    assert sorted(k for k in first if k.startswith("s/stages/")) == ["s/stages/01-b/train/model_1.pt"]
+    assert sorted(k for k in first if k.startswith("s/stages/")) == [
+        "s/stages/00-a/train/tfevents.tar.xz", "s/stages/01-b/train/events.out.tfevents.0",
+        "s/stages/01-b/train/model_1.pt"]  # a finished stage's TensorBoard events packed, an unfinished one's as they are
     # rsl-rl's console block of an iteration is one line of the log (the log is carried with every later call)
     assert first["s/stream.log"] == ("[stream] call 0\n[it 0/2] steps/s=1000 reward=1.50 success_rate=0.2500 "
                                      "it_time=0.10s eta=0:00:01\n")
@@ -117,7 +120,12 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
     # a call shows its own log lines only (at stop 43 an earlier call's lines read as stages run again)
     assert "[stream] call 0" in first["stdout"]
     assert "[stream] call 1" in second["stdout"] and "[stream] call 0" not in second["stdout"]
-    assert sorted(k for k in second if k.startswith("s/stages/")) == ["s/stages/01-b/train/model_3.pt"]
+    assert sorted(k for k in second if k.startswith("s/stages/") and "events.out" not in k) == [
+        "s/stages/00-a/train/tfevents.tar.xz", "s/stages/01-b/train/model_3.pt"]
+    with tarfile.open(runs / "s/stages/00-a/train/tfevents.tar.xz") as pack:  # the second call's events join the first's
+        assert {m.name: pack.extractfile(m).read().decode() for m in pack.getmembers()} == {
+            "events.out.tfevents.0": "finished stage's events, call 0",
+            "events.out.tfevents.1": "finished stage's events, call 1"}
     big = os.urandom(20 << 20)  # a stream larger than one file that comes back: parts of 15 MiB that join to it
     (root / "results" / "gpu" / "s" / "tfevents.bin").write_bytes(big)
     cold = _gpu_stream_call(root, tmp_path / "out3")  # no RUNS: from the repository's copy, nothing left behind

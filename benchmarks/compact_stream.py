@@ -1,0 +1,63 @@
+"""Shrink a `conquer stream` run directory to what a resumed stream needs and the results keep, before a device call
+archives it (`gpu_stream.sh`; every tracked file rides along with each later device call, under 64 MiB in all).
+
+- rsl-rl checkpoints: none for a finished stage (its skill is its output), the newest one for the unfinished stage;
+- a finished stage's copy of the skill it was initialised from (the library has it);
+- `stages/routing/` (the stream regenerates those files byte for byte);
+- a finished stage's TensorBoard event files packed into one `tfevents.tar.xz` beside them (about 1/5.5 of their
+  size; `tar xJf tfevents.tar.xz` in that directory before pointing TensorBoard at it).
+
+    python benchmarks/compact_stream.py RUN_DIR
+"""
+
+import json
+import re
+import shutil
+import sys
+import tarfile
+from pathlib import Path
+
+EVENTS = "events.out.tfevents.*"
+PACK = "tfevents.tar.xz"
+
+
+def stage_of(run: Path, d: Path) -> str | None:
+    """The stage a directory under `run` belongs to (stages/<stage>/...), else None."""
+    parts = d.relative_to(run).parts
+    return parts[1] if len(parts) > 1 and parts[0] == "stages" else None
+
+
+def pack_events(d: Path) -> None:
+    """Move `d`'s event files into `d/tfevents.tar.xz` (joining what an earlier pack holds), atomically."""
+    loose = sorted(d.glob(EVENTS))
+    tmp = d / (PACK + ".tmp")
+    with tarfile.open(tmp, "w:xz") as out:
+        if (d / PACK).is_file():
+            with tarfile.open(d / PACK) as old:
+                for m in old.getmembers():
+                    out.addfile(m, old.extractfile(m))
+        for p in loose:
+            out.add(p, arcname=p.name)
+    tmp.replace(d / PACK)
+    for p in loose:
+        p.unlink()
+
+
+def compact(run: Path) -> None:
+    state = run / "state.json"
+    done = set(json.loads(state.read_text())["done"]) if state.is_file() else set()
+    for d in {p.parent for p in run.rglob("model_*.pt")}:
+        cks = sorted(d.glob("model_*.pt"), key=lambda p: int(re.findall(r"\d+", p.name)[0]))
+        for p in cks if stage_of(run, d) in done else cks[:-1]:
+            p.unlink()
+    for p in run.glob("stages/*/init_skill.safetensors"):
+        if p.parent.name in done:
+            p.unlink()
+    shutil.rmtree(run / "stages" / "routing", ignore_errors=True)
+    for d in {p.parent for p in run.rglob(EVENTS)}:
+        if stage_of(run, d) in done:
+            pack_events(d)
+
+
+if __name__ == "__main__":
+    compact(Path(sys.argv[1]))
