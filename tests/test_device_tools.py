@@ -72,6 +72,17 @@ os.execv({python!r}, [{python!r}] + sys.argv[1:])
 """
 
 
+def _device_stubs(root, fake_python: str):
+    """`root/stub` with the stand-in python3 (`fake_python`) and an nvidia-smi naming an H100: PATH it first."""
+    stub = root / "stub"
+    stub.mkdir()
+    (stub / "python3").write_text(fake_python.format(python=sys.executable))
+    (stub / "nvidia-smi").write_text("#!/bin/sh\necho 'NVIDIA H100 80GB HBM3, 81559 MiB'\n")
+    for f in stub.iterdir():
+        f.chmod(0o755)
+    return stub
+
+
 def _gpu_stream_call(root, out, runs=None) -> dict:
     """One `gpu_stream.sh` call in `root` with the stand-in python3: {archive member: text} of the archive it wrote,
     and its printout under "stdout"."""
@@ -99,12 +110,7 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
         (root / "benchmarks" / script).write_bytes((ROOT / "benchmarks" / script).read_bytes())
     (root / "results" / "gpu" / "s").mkdir(parents=True)
     (root / "results" / "gpu" / "s" / "evals.json").write_text("{}")
-    stub = root / "stub"
-    stub.mkdir()
-    (stub / "python3").write_text(_FAKE_PYTHON.format(python=sys.executable))
-    (stub / "nvidia-smi").write_text("#!/bin/sh\necho 'NVIDIA H100 80GB HBM3, 81559 MiB'\n")
-    for f in stub.iterdir():
-        f.chmod(0o755)
+    _device_stubs(root, _FAKE_PYTHON)
     runs = tmp_path / "runs"
     first = _gpu_stream_call(root, tmp_path / "out1", runs)
     assert first["s/evals.json"] == "{}" and first["s/calls.txt"] == "0 "
@@ -153,17 +159,10 @@ os.execv({python!r}, [{python!r}] + sys.argv[1:])
 def test_gpu_train_call_resumes_from_the_repository_and_shows_its_own_lines(tmp_path):
     """`benchmarks/gpu_train.sh`: a run committed under results/gpu/NAME is resumed (`--resume`) from there, and a call
     prints its own train.log lines only, not those of the calls before it (the log is carried and appended)."""
-    import tarfile
-
     root = tmp_path / "repo"
     (root / "benchmarks").mkdir(parents=True)
     (root / "benchmarks" / "gpu_train.sh").write_bytes((ROOT / "benchmarks" / "gpu_train.sh").read_bytes())
-    stub = root / "stub"
-    stub.mkdir()
-    (stub / "python3").write_text(_FAKE_TRAIN_PYTHON.format(python=sys.executable))
-    (stub / "nvidia-smi").write_text("#!/bin/sh\necho 'NVIDIA H100 80GB HBM3, 81559 MiB'\n")
-    for f in stub.iterdir():
-        f.chmod(0o755)
+    stub = _device_stubs(root, _FAKE_TRAIN_PYTHON)
     printed = []
     for k in range(2):
         out = tmp_path / f"out{k}"
