@@ -273,6 +273,16 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
     return summary
 
 
+def config_changes(old: dict, now: dict, keys=None) -> dict:
+    """{key: (old value, new value)} of the keys (default: every key of `now`) whose values differ."""
+    return {k: (old.get(k), now.get(k)) for k in (now if keys is None else keys) if old.get(k) != now.get(k)}
+
+
+def describe_changes(changed: dict) -> str:
+    """`config_changes` as the refusals word it: 'key was OLD, now NEW, ...'."""
+    return ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in changed.items())
+
+
 def _prepare_out(out: Path, cfg_json: dict, resume: bool) -> None:
     cfg_path = out / "config.json"
     if resume:
@@ -281,10 +291,10 @@ def _prepare_out(out: Path, cfg_json: dict, resume: bool) -> None:
         old = json.loads(cfg_path.read_text())
         old["mappo"] = comparable_mappo(old.get("mappo"))
         now = {**cfg_json, "mappo": comparable_mappo(cfg_json["mappo"])}
-        changed = {k: (old.get(k), v) for k, v in now.items() if old.get(k) != v and k != "iterations"}
+        changed = config_changes(old, now)
+        changed.pop("iterations", None)  # a resumed run may train on for more iterations
         if changed:
-            raise ValueError(f"--resume: the config differs from the run in {out}: "
-                             + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in changed.items()))
+            raise ValueError(f"--resume: the config differs from the run in {out}: " + describe_changes(changed))
     elif out.exists() and any(out.glob("model_*.pt")):
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     out.mkdir(parents=True, exist_ok=True)

@@ -26,7 +26,8 @@ import numpy as np
 
 from ..mappo import MappoConfig, comparable_mappo
 from ..skills import BACKBONE_FORMAT, SKILL_FORMAT, read_artifact, write_skill_file
-from ..train import BASE_MIX, EvalEnvs, TrainConfig, card_name, evaluate_skill, latest_checkpoint, train, write_json
+from ..train import (BASE_MIX, EvalEnvs, TrainConfig, card_name, config_changes, describe_changes, evaluate_skill,
+                     latest_checkpoint, train, write_json)
 from . import metrics
 
 STREAMS = {
@@ -205,7 +206,7 @@ class Stream:
         if self.state_path.is_file():
             state = json.loads(self.state_path.read_text())
             stored, now = _comparable(state["config"]), _comparable(cfg_json)
-            changed = {k: (stored.get(k), v) for k, v in now.items() if stored.get(k) != v}
+            changed = config_changes(stored, now)
             old_it, new_it = changed.pop("base_iterations", (None, None))
             if new_it is not None and (changed or "base" in state["done"] or new_it < old_it):
                 changed["base_iterations"] = (old_it, new_it)
@@ -215,8 +216,7 @@ class Stream:
                 write_json(self.state_path, state)
             if changed:
                 raise ValueError(f"{self.out} holds a stream run with another config; refusing to resume: "
-                                 + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in changed.items())
-                                 + " (use another --out or the same arguments)")
+                                 + describe_changes(changed) + " (use another --out or the same arguments)")
             return state
         self.out.mkdir(parents=True, exist_ok=True)
         state = {"config": cfg_json, "done": [], "b": None, "R": [], "R_task": [], "skills": {}, "routes": [],
@@ -373,24 +373,25 @@ class Stream:
 
     def _base_stage(self) -> None:
         d = self._begin("base")
-        if self.base_from is not None:
-            src_evals = self._take_base(d)
-        else:
+        if self.base_from is None:
             train(self._train_cfg(self.cfg.base_tasks, "base", self.cfg.base_iterations, self.cfg.base_init), d,
                   log=self.log, resume=self._resumable(d))
+        else:
+            self._take_base(d)
         self.state["backbone"] = self._rel(d / "backbone.safetensors")
         self.state["base_skill"] = self._rel(d / "skill.safetensors")
-        if self.base_from is not None:  # the source's memo of the base skill: b without re-simulating it
-            self._adopt_evals(src_evals, [(str(d / "skill.safetensors"), t) for t in self.cfg.tasks])
         base_skill = self._abs(self.state["base_skill"])
-        self.evaluate_many([(base_skill, t) for t in self.cfg.tasks])
+        pairs = [(base_skill, t) for t in self.cfg.tasks]
+        if self.base_from is not None:  # the source's memo of the base skill: b without re-simulating it
+            self._adopt_evals(self.base_from, pairs)
+        self.evaluate_many(pairs)
         self.state["b"] = [self.success_rate(base_skill, t) for t in self.cfg.tasks]
 
-    def _take_base(self, d: Path) -> dict:
+    def _take_base(self, d: Path) -> None:
         """Copy another stream run's finished base stage (`--base-from`) into `d` instead of training theta: streams
         that differ only after the base stage (another method, `stage_init_std`, budget) then share theta and b, and
         a GPU stream started over skips the base training it already paid for. Refused unless the source finished
-        its base stage with the settings that stage depends on (`BASE_SETTINGS`). Returns the source's memo."""
+        its base stage with the settings that stage depends on (`BASE_SETTINGS`)."""
         src = self.base_from  # recorded as given (a path in the checkout moves with the run)
         if not (src / "state.json").is_file():
             raise FileNotFoundError(f"--base-from {src}: no stream run there (no state.json)")
@@ -398,22 +399,22 @@ class Stream:
         if "base" not in src_state["done"]:
             raise ValueError(f"--base-from {src}: its base stage is not finished")
         theirs, mine = _comparable(src_state["config"]), _comparable(self.cfg.to_json())
-        differ = {k: (theirs.get(k), mine.get(k)) for k in BASE_SETTINGS if theirs.get(k) != mine.get(k)}
+        differ = config_changes(theirs, mine, BASE_SETTINGS)
         if differ:
             raise ValueError(f"--base-from {src}: its base stage was made with other settings: "
-                             + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in differ.items())
-                             + " (pass the same ones)")
+                             + describe_changes(differ) + " (pass the same ones)")
         shutil.copytree(src / "stages" / "base", d, dirs_exist_ok=True, ignore=shutil.ignore_patterns("model_*.pt"))
         self.state["base_from"] = str(src)
         self.log(f"[stream] base stage taken from {src} (theta and the base skill; no base training)")
-        evals = src / "evals.json"
-        if src_state["config"]["device"].split(":")[0] != self.cfg.device.split(":")[0]:
-            self.log("[stream] its evaluations ran on another kind of device: b is measured again here")
-            return {}  # a CUDA and a CPU simulation of the same episodes differ; the memo does not know the device
-        return json.loads(evals.read_text()) if evals.is_file() else {}
 
-    def _adopt_evals(self, src_evals: dict, pairs) -> None:
-        """Memo entries of `pairs` that another run measured (keys are content digests, so they hold here too)."""
+    def _adopt_evals(self, src: Path, pairs) -> None:
+        """Memo entries of `pairs` that the stream run in `src` measured (keys are content digests, so they hold here
+        too), unless it ran on another kind of device."""
+        src_device = json.loads((src / "state.json").read_text())["config"]["device"]
+        if src_device.split(":")[0] != self.cfg.device.split(":")[0]:
+            self.log("[stream] its evaluations ran on another kind of device: b is measured again here")
+            return  # a CUDA and a CPU simulation of the same episodes differ; the memo does not know the device
+        src_evals = json.loads((src / "evals.json").read_text()) if (src / "evals.json").is_file() else {}
         for skill, task in pairs:
             key = self._eval_key(skill, task)
             if key in src_evals and key not in self._evals:
