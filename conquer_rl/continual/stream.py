@@ -424,10 +424,12 @@ class Stream:
     def success_rate(self, skill: str, task: str, facts: bool = False):
         """SR of a skill on a task (fixed evaluation seed); the mean return goes to `self._last_return`.
 
-        An evaluation is a deterministic function of (skill tensors, backbone tensors, task and its physics
-        (`physics_fingerprint`), seed, episodes), so its SR and return are memoised in `evals.json` (written at once;
-        a killed run keeps them): an unchanged old skill is not re-simulated in every later row of R (on a GPU an
-        evaluation runs up to 1000 eager control steps; its env is built once per task and reused, `EvalEnvs`).
+        On CPU an evaluation is a deterministic function of (skill tensors, backbone tensors, task and its physics
+        (`physics_fingerprint`), seed, episodes); on a GPU it is only up to atomics-order noise (the same skill and
+        seeds: 92 and 96 of 128 on one H100, README). Its SR and return are memoised in `evals.json` (written at once;
+        a killed run keeps them), so an unchanged old skill is not re-simulated in every later row of R, and a
+        memoised value is what every later row reads (R_Ti = R_ii on a GPU too). On a GPU an evaluation runs up to
+        1000 eager control steps; its env is built once per task and reused (`EvalEnvs`).
         `facts` (the stage's own rollouts for the describer) always simulates."""
         key = self._eval_key(skill, task)
         if not facts and key in self._evals:
