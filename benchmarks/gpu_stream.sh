@@ -27,7 +27,9 @@ if [ -d "$RUN" ] && [ -n "${RUNS:-}" ]; then echo "continuing $RUN (kept on this
 else mkdir -p "$RUN"; [ -d "results/gpu/$NAME" ] && cp -r "results/gpu/$NAME/." "$RUN/"; fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 before=$( ([ -f "$RUN/stream.log" ] && wc -l < "$RUN/stream.log") || echo 0)  # the log holds every earlier call's lines: show this call's only
-timeout -k 45 "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" "$@" 2>&1 \
+# --time-limit: a stage trained too late for its evaluations to finish in this call leaves them to the next call
+# (15 s less than LIMIT: the process starts and imports before the stream's clock starts)
+timeout -k 45 "$LIMIT" python3 -m conquer_rl.cli stream --device cuda --out "$RUN" --time-limit "$((LIMIT - 15))" "$@" 2>&1 \
   | grep -v "^\s*(\|^\s*)$\|^Actor Model\|^Critic Model" | python3 benchmarks/compact_log.py >> "$RUN/stream.log" || true
 tail -n +"$((before + 1))" "$RUN/stream.log" | grep -E "^\[(stream|eval|train)\]|^resuming|Error|error" | tail -30 \
   || true  # no match must not end the call before its archive is written

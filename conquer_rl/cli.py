@@ -153,7 +153,7 @@ def _cmd_stream(args) -> int:
     quiet_warp()
     cfg = stream_config(args)
     out = args.out or f"runs/stream-{cfg.stream.replace('/', '_')}-{args.method}-s{args.seed}"
-    summary = Stream(cfg, out, base_from=args.base_from).run()
+    summary = Stream(cfg, out, base_from=args.base_from, time_limit_s=args.time_limit).run()
     print(format_table(summary))
     print(f"\nsummary: {out}/summary.json   library: {out}/library   report: conquer report {out}")
     return 0
@@ -261,6 +261,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "on a GPU one per task, up to the cores less 2)")
     st.add_argument("--stage-init-std", type=float, help="action std every task stage starts from (default: the "
                                                          "retrieved skill's; see conquer train --init-std)")
+    st.add_argument("--time-limit", type=float, metavar="S",
+                    help="seconds this call may run (e.g. a GPU call's limit): a stage whose training ends with less "
+                         "time left than the last stage's evaluations took stops there (exit 0) and the next call "
+                         "evaluates it, instead of losing evaluations cut off in flight")
     st.add_argument("--eval-stall", type=float,
                     help="seconds the eval workers may go without finishing an evaluation or an env build before the "
                          "stream stops them and evaluates in its own process (default 300)")

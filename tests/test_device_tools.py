@@ -52,6 +52,7 @@ if sys.argv[1:3] == ["-m", "conquer_rl.cli"]:
     calls = run / "calls.txt"
     n = len(calls.read_text().split()) if calls.is_file() else 0
     calls.write_text((calls.read_text() if n else "") + f"{{n}} ")
+    (run / "args.txt").write_text(" ".join(sys.argv[3:]))
     for d in ("stages/00-a/train", "stages/01-b/train", "stages/routing"):
         (run / d).mkdir(parents=True, exist_ok=True)
     (run / "stages/00-a/train/model_9.pt").write_text("finished stage")
@@ -114,6 +115,8 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
     runs = tmp_path / "runs"
     first = _gpu_stream_call(root, tmp_path / "out1", runs)
     assert first["s/evals.json"] == "{}" and first["s/calls.txt"] == "0 "
+    # the stream knows the call's limit (LIMIT=30 less 15 s for the start), so it can leave a row to the next call
+    assert first["s/args.txt"].startswith("stream --device cuda --out ") and " --time-limit 15 " in first["s/args.txt"]
     assert sorted(k for k in first if k.startswith("s/stages/")) == [
         "s/stages/00-a/train/tfevents.tar.xz", "s/stages/01-b/train/events.out.tfevents.0",
         "s/stages/01-b/train/model_1.pt"]  # a finished stage's TensorBoard events packed, an unfinished one's as they are

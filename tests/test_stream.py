@@ -35,9 +35,9 @@ def config(method="conquer", budget=2):
                         mappo=MappoConfig(num_steps_per_env=8, learning_rate=1e-3))
 
 
-def run_cli(out, wait=True):
+def run_cli(out, wait=True, extra=()):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "conquer_rl.cli", "stream", *ARGS, "--out", str(out)]
+    cmd = [sys.executable, "-m", "conquer_rl.cli", "stream", *ARGS, "--out", str(out), *extra]
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True)
     if wait:
         _, err = p.communicate(timeout=900)
@@ -688,6 +688,26 @@ def test_go2_stream_runs_the_gpu_streams_path_on_cpu(tmp_path, monkeypatch):
     assert by_task["2d-cuboid-rough"].metadata["team_size"] == 2
     texts = lib.load_texts(by_task["2d-cuboid-rough"].id)
     assert len(texts) == 2 and all(t.startswith("Two robot dogs on rough terrain push") for t in texts), texts
+
+
+def test_a_call_short_of_time_leaves_a_trained_stages_evaluations_to_the_next(uninterrupted, tmp_path):
+    """`--time-limit`: a stage whose training ends with less of the call's time left than the last stage's
+    evaluations took stops before them (exit status 0, the stage unfinished, its skill trained); the same command
+    without the limit then finishes the stream with the uninterrupted run's library and R."""
+    out = tmp_path / "limited"
+    run_cli(out, extra=["--time-limit", "0"])  # asserts exit status 0
+    state = json.loads((out / "state.json").read_text())
+    assert state["done"] == ["base", f"00-{TASKS[0]}"] and len(state["evaluation_seconds"]) == 1
+    assert len(state["R"]) == 1 and (out / "stages" / f"01-{TASKS[1]}" / "train" / "skill.safetensors").is_file()
+    run_cli(out)
+    a, b = library_snapshot(uninterrupted / "library"), library_snapshot(out / "library")
+    assert set(a) == set(b)
+    for k in a:
+        assert a[k][0] == b[k][0] and np.allclose(a[k][1], b[k][1])
+        assert all(torch.equal(a[k][2][n], b[k][2][n]) for n in a[k][2])
+    done = json.loads((out / "summary.json").read_text())
+    assert done["R"] == json.loads((uninterrupted / "summary.json").read_text())["R"]
+    assert len(json.loads((out / "state.json").read_text())["evaluation_seconds"]) == 2
 
 
 def test_a_stopped_call_counts_its_seconds_and_keeps_the_last_finished_state(uninterrupted, tmp_path):

@@ -163,16 +163,26 @@ def default_base_tasks(tasks) -> tuple[str, ...]:
     return tuple(out)
 
 
-class Stream:
-    """One resumable stream run in `out`."""
+class EvaluationsDeferred(SystemExit):
+    """A call's `time_limit_s` would end in a stage's evaluations: the stream stops before them, with exit status
+    0 and the stage's training done (kept), and the next call evaluates the stage."""
 
-    def __init__(self, cfg: StreamConfig, out, log=print, base_from=None):
+
+class Stream:
+    """One resumable stream run in `out`. `time_limit_s`: seconds this call may run (a GPU call's limit); a task
+    stage whose training ends with less time left than the last stage's evaluations took stops there
+    (`EvaluationsDeferred`) instead of being cut off with its evaluations in flight, which would lose them all.
+    A GPU stream resumes a stage within it, so the next call keeps the training (a CPU stream retrains the stage).
+    Speed only: the results are the same with any limit."""
+
+    def __init__(self, cfg: StreamConfig, out, log=print, base_from=None, time_limit_s: float | None = None):
         if cfg.method not in METHODS:
             raise ValueError(f"--method {cfg.method!r}: use one of {sorted(METHODS)}")
         if cfg.base_iterations == 0 and not cfg.base_init:
             raise ValueError("--base-iterations 0 uses the --base-init backbone as theta unchanged: pass --base-init")
         self.cfg, self.out, self.log = cfg, Path(out).resolve(), log
         self.base_from = None if base_from is None else Path(base_from)
+        self.time_limit_s = time_limit_s
         self.mode, self.init_rule, self.routing = METHODS[cfg.method]
         if not cfg.base_tasks:
             from conquer_sim.tasks import is_point_mini
@@ -187,7 +197,7 @@ class Stream:
         self._evals = json.loads(self._evals_path.read_text()) if self._evals_path.is_file() else {}
         self._eval_envs = EvalEnvs(cfg.device)
         self._pool = None
-        self._wall_mark = time.perf_counter()
+        self._wall_mark = self._call_start = time.perf_counter()  # the call's clock for `time_limit_s`
 
     @classmethod
     def open(cls, out, log=print) -> "Stream":
@@ -546,10 +556,27 @@ class Stream:
         if self.cfg.method == "ewc":
             self._ewc_consolidate(skill, task, d)
         self.state["skills"][task] = self._rel(skill)
+        self._defer_evaluations_past_the_limit(i)
+        t0 = time.perf_counter()
         own = self.success_rate(skill, task, facts=True)
         self._own_return = own["mean_return"]
         self._library_update(i, task, skill, own, d, route)
         self._evaluate_row(i, own["sr"])
+        self.state.setdefault("evaluation_seconds", []).append(time.perf_counter() - t0)
+
+    def _defer_evaluations_past_the_limit(self, i: int) -> None:
+        """Raise `EvaluationsDeferred` when `time_limit_s` leaves less than the last task stage's evaluations took
+        (its own evaluation, library update and row of R; `evaluation_seconds` in state.json, None before any).
+        At stop 44 two of four GPU calls ended in a row, losing about 45-60 s of evaluations each (reckoned from
+        the calls' stage starts and iteration times)."""
+        spent = self.state.get("evaluation_seconds")
+        if self.time_limit_s is None or not spent:
+            return
+        left = self.time_limit_s - (time.perf_counter() - self._call_start)
+        if left < spent[-1]:
+            self.log(f"[stream] stage {i:02d} trained; its evaluations took {spent[-1]:.0f} s last time and "
+                     f"{left:.0f} s of the call's limit are left: the next call evaluates it")
+            raise EvaluationsDeferred(0)
 
     def _init_skill(self, i: int, d: Path):
         """(skill file to initialise from or None, retrieval record)."""
