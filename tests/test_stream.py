@@ -58,6 +58,15 @@ def library_snapshot(path):
             for e in lib.entries()}
 
 
+def assert_same_library(path_a, path_b):
+    """The two libraries hold the same entries: task, centroid (to float tolerance) and tensors (bit for bit)."""
+    a, b = library_snapshot(path_a), library_snapshot(path_b)
+    assert set(a) == set(b)
+    for k in a:
+        assert a[k][0] == b[k][0] and np.allclose(a[k][1], b[k][1])
+        assert all(torch.equal(a[k][2][n], b[k][2][n]) for n in a[k][2])
+
+
 def test_matrix_metrics_and_task_aware_exactness(uninterrupted):
     s = json.loads((uninterrupted / "summary.json").read_text())
     R, b = np.array(s["R"]), np.array(s["b"])
@@ -153,11 +162,7 @@ def test_kill_mid_stage_then_resume_gives_the_same_library(uninterrupted, tmp_pa
     cut = json.loads((out / "summary.json").read_text())  # written at every finished stage
     assert cut["stages_done"] == 1 and cut["R"] == state["R"] and "final_sr" not in cut
     run_cli(out)  # the same command resumes
-    a, b = library_snapshot(uninterrupted / "library"), library_snapshot(out / "library")
-    assert set(a) == set(b)
-    for k in a:
-        assert a[k][0] == b[k][0] and np.allclose(a[k][1], b[k][1])
-        assert all(torch.equal(a[k][2][n], b[k][2][n]) for n in a[k][2])
+    assert_same_library(uninterrupted / "library", out / "library")
     sa = json.loads((uninterrupted / "summary.json").read_text())
     sb = json.loads((out / "summary.json").read_text())
     assert sa["R"] == sb["R"] and sa["R_task_aware"] == sb["R_task_aware"]
@@ -700,11 +705,7 @@ def test_a_call_short_of_time_leaves_a_trained_stages_evaluations_to_the_next(un
     assert state["done"] == ["base", f"00-{TASKS[0]}"] and len(state["evaluation_seconds"]) == 1
     assert len(state["R"]) == 1 and (out / "stages" / f"01-{TASKS[1]}" / "train" / "skill.safetensors").is_file()
     run_cli(out)
-    a, b = library_snapshot(uninterrupted / "library"), library_snapshot(out / "library")
-    assert set(a) == set(b)
-    for k in a:
-        assert a[k][0] == b[k][0] and np.allclose(a[k][1], b[k][1])
-        assert all(torch.equal(a[k][2][n], b[k][2][n]) for n in a[k][2])
+    assert_same_library(uninterrupted / "library", out / "library")
     done = json.loads((out / "summary.json").read_text())
     assert done["R"] == json.loads((uninterrupted / "summary.json").read_text())["R"]
     assert len(json.loads((out / "state.json").read_text())["evaluation_seconds"]) == 2
