@@ -186,6 +186,34 @@ def test_a_stage_killed_after_its_first_library_write_is_undone(uninterrupted, t
     assert not (run / f"library.before-{stage}").exists()
 
 
+def test_an_ewc_stage_killed_after_folding_its_fisher_in_is_undone(uninterrupted, tmp_path):
+    """`ewc` folds each stage's Fisher into ewc.safetensors before the stage's evaluations; a stage killed after
+    that and run again must fold it into the file as the stage found it (the second fold counted the task twice),
+    and a first stage that found no file must find none again."""
+    import shutil
+
+    run = tmp_path / "ewc"
+    shutil.copytree(uninterrupted, run)
+    state = json.loads((run / "state.json").read_text())
+    state["config"]["method"] = "ewc"
+    (run / "state.json").write_text(json.dumps(state))
+    ewc, first, second = run / "ewc.safetensors", f"00-{TASKS[0]}", f"01-{TASKS[1]}"
+    Stream.open(run)._begin(first)  # no Fisher yet ...
+    ewc.write_bytes(b"task 0")  # ... the stage folds its own in and is killed before `_commit`
+    Stream.open(run)._begin(first)
+    assert not ewc.exists()
+    ewc.write_bytes(b"task 0")
+    s = Stream.open(run)
+    s._commit(first)
+    s._begin(second)
+    ewc.write_bytes(b"task 0 + task 1")  # killed after the fold
+    s = Stream.open(run)
+    s._begin(second)  # the re-run
+    assert ewc.read_bytes() == b"task 0"
+    s._commit(second)  # a finished stage drops its backups
+    assert not list(run.glob("ewc.before-*")) and s.cfg.method == "ewc"
+
+
 def test_changed_config_refuses_to_resume(uninterrupted):
     with pytest.raises(ValueError, match="budget was 2, now 3"):
         Stream(config(budget=3), uninterrupted)
@@ -283,6 +311,20 @@ def test_finetune_is_measured(tmp_path):
     assert read_artifact(tmp_path / "ft" / state["skills"][TASKS[1]], SKILL_FORMAT)[1]["mode"] == "full"
     # measured, not assumed: the last row re-evaluates the shared policy on the first task
     assert state["R"][1][0] == pytest.approx(R[1, 0])
+
+
+def test_ewc_consolidates_a_fisher_per_stage_and_leaves_no_backup(tmp_path):
+    """`ewc`: full-parameter stages with the online-EWC penalty; the consolidated diagonal Fisher (non-negative,
+    finite, not all zero) is kept in ewc.safetensors beside its anchor parameters, and no stage's backup is left."""
+    from safetensors.torch import load_file
+
+    s = Stream(config("ewc"), tmp_path / "ewc").run()
+    assert np.array(s["R"]).shape == (2, 2) and s["method"] == "ewc"
+    saved = load_file(str(tmp_path / "ewc" / "ewc.safetensors"))
+    fisher = [v for k, v in saved.items() if k.startswith("fisher.")]
+    assert fisher and all(torch.isfinite(f).all() and (f >= 0).all() for f in fisher)
+    assert sum(float(f.sum()) for f in fisher) > 0 and len(saved) > len(fisher)
+    assert not list((tmp_path / "ewc").glob("ewc.before-*"))
 
 
 def test_multitask_rounds_pass_one_policy_and_one_optimizer(tmp_path):

@@ -261,6 +261,8 @@ class Stream:
         backup = self.out / f"library.before-{stage}"
         if backup.exists():
             shutil.rmtree(backup)
+        for kept in self._ewc_backups(stage):
+            kept.unlink(missing_ok=True)
 
     def _begin(self, stage: str) -> Path:
         """Fresh directory for `stage` (a partial one from a killed run is removed; the library is restored)."""
@@ -281,7 +283,29 @@ class Stream:
         else:
             backup.mkdir(parents=True)
             absent.touch()
+        if self.cfg.method == "ewc":
+            self._restore_or_keep_ewc(stage)
         return d
+
+    def _ewc_backups(self, stage: str) -> tuple[Path, Path]:
+        """(copy of ewc.safetensors as `stage` found it, marker that it found none)."""
+        return self.out / f"ewc.before-{stage}.safetensors", self.out / f"ewc.before-{stage}.none"
+
+    def _restore_or_keep_ewc(self, stage: str) -> None:
+        """EWC's consolidated Fisher as `stage` found it: restored when a killed run of the stage had folded its
+        Fisher in already (folding it again would count the task twice), else kept for that case."""
+        ewc = self.out / "ewc.safetensors"
+        backup, none = self._ewc_backups(stage)
+        if backup.exists():
+            shutil.copyfile(backup, ewc)
+        elif none.exists():
+            ewc.unlink(missing_ok=True)
+        elif ewc.exists():
+            tmp = backup.with_suffix(".tmp")  # a copy cut short must not pass for the backup
+            shutil.copyfile(ewc, tmp)
+            os.replace(tmp, backup)
+        else:
+            none.touch()
 
     # paths in state.json and evals.json are relative to the run directory, so a run moves between machines (a GPU
     # call's $OUT, a checkout's results/) and resumes or reports there; an absolute path is used as it is
@@ -553,11 +577,11 @@ class Stream:
         train(cfg, d / "train", log=self.log, regularizer=ewc, resume=self._resumable(d / "train"),
               copy_backbone=False)
         skill = str(d / "train" / "skill.safetensors")
+        self._defer_evaluations_past_the_limit(i)
+        t0 = time.perf_counter()
         if self.cfg.method == "ewc":
             self._ewc_consolidate(skill, task, d)
         self.state["skills"][task] = self._rel(skill)
-        self._defer_evaluations_past_the_limit(i)
-        t0 = time.perf_counter()
         own = self.success_rate(skill, task, facts=True)
         self._own_return = own["mean_return"]
         self._library_update(i, task, skill, own, d, route)
@@ -566,7 +590,8 @@ class Stream:
 
     def _defer_evaluations_past_the_limit(self, i: int) -> None:
         """Raise `EvaluationsDeferred` when `time_limit_s` leaves less than the last task stage's evaluations took
-        (its own evaluation, library update and row of R; `evaluation_seconds` in state.json, None before any).
+        (`ewc`'s Fisher consolidation, its own evaluation, library update and row of R; `evaluation_seconds` in
+        state.json, None before any).
         At stop 44 two of four GPU calls ended in a row, losing about 45-60 s of evaluations each (reckoned from
         the calls' stage starts and iteration times)."""
         spent = self.state.get("evaluation_seconds")
