@@ -35,9 +35,9 @@ def config(method="conquer", budget=2):
                         mappo=MappoConfig(num_steps_per_env=8, learning_rate=1e-3))
 
 
-def run_cli(out, wait=True, extra=()):
+def run_cli(out, wait=True):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "conquer_rl.cli", "stream", *ARGS, "--out", str(out), *extra]
+    cmd = [sys.executable, "-m", "conquer_rl.cli", "stream", *ARGS, "--out", str(out)]
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True)
     if wait:
         _, err = p.communicate(timeout=900)
@@ -737,20 +737,41 @@ def test_go2_stream_runs_the_gpu_streams_path_on_cpu(tmp_path, monkeypatch):
     assert len(texts) == 2 and all(t.startswith("Two robot dogs on rough terrain push") for t in texts), texts
 
 
-def test_a_call_short_of_time_leaves_a_trained_stages_evaluations_to_the_next(uninterrupted, tmp_path):
+def test_a_call_short_of_time_leaves_a_trained_stages_evaluations_to_the_next(uninterrupted, tmp_path, monkeypatch):
     """`--time-limit`: a stage whose training ends with less of the call's time left than the last stage's
-    evaluations took stops before them (exit status 0, the stage unfinished, its skill trained); the same command
-    without the limit then finishes the stream with the uninterrupted run's library and R."""
-    out = tmp_path / "limited"
-    run_cli(out, extra=["--time-limit", "0"])  # asserts exit status 0
-    state = json.loads((out / "state.json").read_text())
-    assert state["done"] == ["base", f"00-{TASKS[0]}"] and len(state["evaluation_seconds"]) == 1
-    assert len(state["R"]) == 1 and (out / "stages" / f"01-{TASKS[1]}" / "train" / "skill.safetensors").is_file()
-    run_cli(out)
-    assert_same_library(uninterrupted / "library", out / "library")
-    done = json.loads((out / "summary.json").read_text())
-    assert done["R"] == json.loads((uninterrupted / "summary.json").read_text())["R"]
-    assert len(json.loads((out / "state.json").read_text())["evaluation_seconds"]) == 2
+    evaluations took stops before them (`EvaluationsDeferred`, exit status 0), with nothing of the stage evaluated or
+    committed; with time enough, without a limit, or before any stage's evaluations were timed, it evaluates."""
+    import shutil
+
+    from conquer_rl import cli
+    from conquer_rl.continual import stream as stream_mod
+    from conquer_rl.continual.stream import EvaluationsDeferred
+
+    assert cli.build_parser().parse_args(["stream", "--time-limit", "300"]).time_limit == 300
+    timed = json.loads((uninterrupted / "state.json").read_text())["evaluation_seconds"]
+    assert len(timed) == len(TASKS) and all(t > 0 for t in timed)  # every task stage's evaluations, timed
+
+    class Evaluating(Exception):
+        pass
+
+    def evaluate(*_, **__):
+        raise Evaluating
+
+    run = tmp_path / "run"
+    shutil.copytree(uninterrupted, run)
+    committed = (run / "state.json").read_text()
+    monkeypatch.setattr(stream_mod, "train", lambda *a, **k: None)  # stage 01's training is done (its skill is there)
+    monkeypatch.setattr(Stream, "success_rate", evaluate)
+    s = Stream.open(run, log=lambda *_: None)
+    s.cfg.resume_within_stage = True  # as on a GPU: the stage's trained skill stays for the next call
+    for limit, last, stops in ((60.0, [100.0], True), (60.0, [10.0], False), (None, [100.0], False),
+                               (60.0, [], False)):
+        s.time_limit_s, s.state["evaluation_seconds"] = limit, last
+        with pytest.raises(EvaluationsDeferred if stops else Evaluating) as raised:
+            s._task_stage(1)
+        if stops:
+            assert raised.value.code == 0 and (run / "state.json").read_text() == committed
+            assert (run / "stages" / f"01-{TASKS[1]}" / "train" / "skill.safetensors").is_file()
 
 
 def test_a_stopped_call_counts_its_seconds_and_keeps_the_last_finished_state(uninterrupted, tmp_path):
