@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import random
 import shutil
 import time
@@ -294,16 +293,16 @@ class Stream:
     def _restore_or_keep_ewc(self, stage: str) -> None:
         """EWC's consolidated Fisher as `stage` found it: restored when a killed run of the stage had folded its
         Fisher in already (folding it again would count the task twice), else kept for that case."""
+        from ..library import atomic_write_bytes  # a copy cut short must not pass for the file
+
         ewc = self.out / "ewc.safetensors"
         backup, none = self._ewc_backups(stage)
         if backup.exists():
-            shutil.copyfile(backup, ewc)
+            atomic_write_bytes(ewc, backup.read_bytes())
         elif none.exists():
             ewc.unlink(missing_ok=True)
         elif ewc.exists():
-            tmp = backup.with_suffix(".tmp")  # a copy cut short must not pass for the backup
-            shutil.copyfile(ewc, tmp)
-            os.replace(tmp, backup)
+            atomic_write_bytes(backup, ewc.read_bytes())
         else:
             none.touch()
 
