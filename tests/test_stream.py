@@ -124,10 +124,10 @@ def test_summary_carries_the_descriptors_and_queries_the_report_maps(uninterrupt
     assert f"{len(s['descriptors'])} descriptors from summary.json, 2 queries" in note
 
 
-def test_eta_counts_the_stages_this_call_finished():
-    """This call's mean stage time times the stages left, whatever earlier calls finished (the progress line used
-    to divide by a count that fell to 1 once a resumed or long call had finished a stage)."""
-    assert stream_eta(300.0, 2, 7) == 1050.0
+def test_eta_is_the_mean_stage_time_over_every_call():
+    """The stream's wall seconds over all its calls per finished stage, times the stages left (a resumed stage's
+    earlier seconds count: the GPU stream's ETA after resumed stages used to be about half the real time)."""
+    assert stream_eta(3000.0, 6, 9) == 4500.0
     assert stream_eta(40.0, 0, 3) == 120.0  # before any stage finished: the elapsed time per stage
 
 

@@ -73,9 +73,11 @@ def resolve_stream(stream: str) -> tuple[str, ...]:
                      "ids, or a file with one task id per line")
 
 
-def stream_eta(elapsed: float, done_this_call: int, remaining: int) -> float:
-    """Seconds left (s): the mean time of this call's finished stages times the stages left."""
-    return remaining * elapsed / max(1, done_this_call)
+def stream_eta(wall_s: float, done: int, remaining: int) -> float:
+    """Seconds left (s): the mean wall time of the finished stages, over every call of the stream (`wall_s` of
+    state.json), times the stages left. (Counting this call alone underestimated by up to half: a call that
+    finishes a stage an earlier call had mostly trained looks like a short stage.)"""
+    return remaining * wall_s / max(1, done)
 
 
 @dataclass
@@ -378,7 +380,6 @@ class Stream:
         return self.write_summary()
 
     def _run_stages(self, stages: list[str], t0: float) -> None:
-        finished_before = len(self.state["done"])  # stages of earlier calls: the ETA counts this call's only
         for k, stage in enumerate(stages):
             if stage in self.state["done"]:
                 continue
@@ -392,8 +393,7 @@ class Stream:
             else:
                 self._task_stage(k - 1)
             self._commit(stage)
-            eta = stream_eta(time.perf_counter() - t0, len(self.state["done"]) - finished_before,
-                             len(stages) - len(self.state["done"]))
+            eta = stream_eta(self.state["wall_s"], len(self.state["done"]), len(stages) - len(self.state["done"]))
             self.log(f"[stream] finished {stage}; ETA {eta:.0f} s")
 
     def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None, init_std=None) -> TrainConfig:
