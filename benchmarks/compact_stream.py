@@ -4,12 +4,15 @@ archives it (`gpu_stream.sh`; every tracked file rides along with each later dev
 - rsl-rl checkpoints: none for a finished stage (its skill is its output), the newest one for the unfinished stage;
 - a finished stage's copy of the skill it was initialised from (the library has it);
 - `stages/routing/` (the stream regenerates those files byte for byte);
+- the unfinished stage's library backup (`library.before-<stage>`) while it equals the library, i.e. before the stage
+  wrote its entry (it trains first): the resumed stage takes the same backup again (about 0.5 MB per library entry);
 - a finished stage's TensorBoard event files packed into one `tfevents.tar.xz` beside them (about 1/5.5 of their
   size; `tar xJf tfevents.tar.xz` in that directory before pointing TensorBoard at it).
 
     python benchmarks/compact_stream.py RUN_DIR
 """
 
+import filecmp
 import json
 import re
 import shutil
@@ -25,6 +28,13 @@ def stage_of(run: Path, d: Path) -> str | None:
     """The stage a directory under `run` belongs to (stages/<stage>/...), else None."""
     parts = d.relative_to(run).parts
     return parts[1] if len(parts) > 1 and parts[0] == "stages" else None
+
+
+def same_tree(a: Path, b: Path) -> bool:
+    """Whether folders `a` and `b` hold the same files, byte for byte."""
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    return files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file()) and all(
+        filecmp.cmp(a / p, b / p, shallow=False) for p in files)
 
 
 def pack_events(d: Path) -> None:
@@ -54,6 +64,9 @@ def compact(run: Path) -> None:
         if p.parent.name in done:
             p.unlink()
     shutil.rmtree(run / "stages" / "routing", ignore_errors=True)
+    for backup in run.glob("library.before-*"):
+        if (run / "library").is_dir() and same_tree(backup, run / "library"):
+            shutil.rmtree(backup)
     for d in {p.parent for p in run.rglob(EVENTS)}:
         if stage_of(run, d) in done:
             pack_events(d)

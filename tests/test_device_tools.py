@@ -60,6 +60,11 @@ if sys.argv[1:3] == ["-m", "conquer_rl.cli"]:
     (run / f"stages/01-b/train/events.out.tfevents.{{n}}").write_text(f"unfinished stage's events, call {{n}}")
     (run / "stages/00-a/init_skill.safetensors").write_text("retrieved skill")
     (run / "stages/routing/r.safetensors").write_text("regenerated")
+    for d in ("library", "library.before-01-b"):
+        (run / d).mkdir(exist_ok=True)
+    (run / "library/index.json").write_text("entry of 00-a")
+    # the unfinished stage's backup of the library: as the library in the first call, before its update in the second
+    (run / "library.before-01-b/index.json").write_text("entry of 00-a" if n == 0 else "before 01-b's entry")
     for it in (2 * n, 2 * n + 1):
         (run / f"stages/01-b/train/model_{{it}}.pt").write_text(str(it))
     (run / "state.json").write_text(json.dumps({{"done": ["base", "00-a"]}}))
@@ -104,7 +109,8 @@ def _gpu_stream_call(root, out, runs=None) -> dict:
 def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resumes(tmp_path):
     """`benchmarks/gpu_stream.sh`: a call starts from the repository's copy of the stream, or with RUNS from the copy
     an earlier call left on the machine; its archive keeps the newest checkpoint of the unfinished stage only, no
-    checkpoint or retrieved-skill copy of a finished stage and no routing files, and its log one line per iteration."""
+    checkpoint or retrieved-skill copy of a finished stage, no routing files and no library backup that equals the
+    library, and its log one line per iteration."""
     root = tmp_path / "repo"
     (root / "benchmarks").mkdir(parents=True)
     for script in ("gpu_stream.sh", "compact_log.py", "compact_stream.py"):
@@ -123,8 +129,11 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
     # rsl-rl's console block of an iteration is one line of the log (the log is carried with every later call)
     assert first["s/stream.log"] == ("[stream] call 0\n[it 0/2] steps/s=1000 reward=1.50 success_rate=0.2500 "
                                      "it_time=0.10s eta=0:00:01\n")
+    # the unfinished stage's library backup only while it differs from the library (the stage wrote its entry)
+    assert first["s/library/index.json"] == "entry of 00-a" and "s/library.before-01-b/index.json" not in first
     (root / "results" / "gpu" / "s" / "evals.json").write_text("stale")  # a warm machine's copy wins
     second = _gpu_stream_call(root, tmp_path / "out2", runs)
+    assert second["s/library.before-01-b/index.json"] == "before 01-b's entry"
     assert second["s/evals.json"] == "{}" and second["s/calls.txt"] == "0 1 "
     # a call shows its own log lines only (at stop 43 an earlier call's lines read as stages run again)
     assert "[stream] call 0" in first["stdout"]

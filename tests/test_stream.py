@@ -373,7 +373,8 @@ def test_a_moved_stream_reads_its_files_and_memo(uninterrupted, tmp_path, monkey
     assert s.skill_of(TASKS[0]).startswith(str(moved))
     monkeypatch.setattr(stream_mod, "evaluate_skill", lambda *a, **k: pytest.fail("a memoised evaluation re-ran"))
     assert s.success_rate(s.skill_of(TASKS[0]), TASKS[0]) == s.state["R_task"][0][0]
-    assert s.measured_sr(TASKS[0], TASKS[1]) == s.state["R"][0][1]  # the routed entry's regenerated file
+    assert s.measured_sr(TASKS[0], TASKS[1]) == s.state["R"][0][1]  # the routed entry's skill, rewritten
+    assert not (moved / "stages" / "routing").exists()  # ... in a temporary folder: a read leaves the run as it was
     assert s.write_summary()["R"] == json.loads((uninterrupted / "summary.json").read_text())["R"]
 
 

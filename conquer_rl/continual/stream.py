@@ -17,6 +17,7 @@ import dataclasses
 import json
 import random
 import shutil
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -552,14 +553,23 @@ class Stream:
     def measured_sr(self, source_task: str, task: str, simulate: bool = False) -> float | None:
         """The SR this stream measured for the library entry of `source_task` (its current revision, as routing
         evaluated it) on `task`, or for `task`'s own skill when the two are the same; None if it never ran that
-        evaluation, unless `simulate` runs it now (with the stream's episodes and seed, memoised in `evals.json`)."""
+        evaluation, unless `simulate` runs it now (with the stream's episodes and seed, memoised in `evals.json`).
+        Without `simulate` nothing is written into the run: an entry's skill file goes to a temporary folder (the memo
+        key holds its tensors' digest, not its path)."""
         if source_task == task and self.skill_of(task):
-            skill = Path(self.skill_of(task))
-        else:
-            entry_id = self.state.get("entry_of_task", {}).get(source_task)
-            if entry_id is None:
-                return None
-            skill = self.routing_file(self.library.get(entry_id))
+            return self._measured(Path(self.skill_of(task)), task, simulate)
+        entry_id = self.state.get("entry_of_task", {}).get(source_task)
+        if entry_id is None:
+            return None
+        entry = self.library.get(entry_id)
+        if simulate:
+            return self._measured(self.routing_file(entry), task, simulate)
+        with tempfile.TemporaryDirectory() as tmp:
+            skill = Path(tmp) / "skill.safetensors"
+            self.write_entry_skill(entry, skill)
+            return self._measured(skill, task, simulate)
+
+    def _measured(self, skill: Path, task: str, simulate: bool) -> float | None:
         if not skill.is_file():
             return None
         if simulate:  # the memo when there is one, else a simulation
