@@ -284,6 +284,21 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
     assert s.state["b"] == json.loads((GPU_STREAM / "state.json").read_text())["b"]
 
 
+def test_the_restarted_gpu_stream_resumes_with_its_documented_command(tmp_path):
+    """The README's command for `canonical14-conquer-std03-s0` (the stream the device calls continue) opens its
+    committed state as it is: a changed default would refuse the next call as 'another config'."""
+    from conquer_rl.cli import build_parser, stream_config
+
+    committed = GPU_STREAM.parent / "canonical14-conquer-std03-s0" / "state.json"
+    cmd = re.search(r"`RUNS=\S+ LIMIT=\d+ bash benchmarks/gpu_stream.sh canonical14-conquer-std03-s0 ([^`]+)`",
+                    (GPU_STREAM.parents[2] / "README.md").read_text()).group(1)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "state.json").write_bytes(committed.read_bytes())
+    args = build_parser().parse_args(("stream --device cuda " + cmd).split())
+    s = Stream(stream_config(args), tmp_path / "run", log=lambda *_: None)
+    assert s.state == json.loads(committed.read_text()) and len(s.state["done"]) >= 6  # base and stages 00-04
+
+
 def test_stage_init_std_starts_every_task_stage_from_that_std(tmp_path):
     """`--stage-init-std`: each task stage's training starts from the given action std (recorded in its config)
     instead of the retrieved skill's; after its iteration the skill's std is still close to it."""
