@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conquer_rl.continual.metrics import (StreamResult, aggregate_seeds, bwt, compute_metrics, final_sr, fwt,
-                                          growth_curve, mean_std)
+                                          growth_curve, mean_std, prefix_metrics)
 from conquer_rl.continual.report import load_paper_tables, pca_2d, write_report
 
 # R[i, j] = SR on task j after training stage i (0-based; the paper's R_{i+1, j+1}).
@@ -39,6 +39,18 @@ def test_hand_computed_4x4():
     assert set(m) == {"final_sr", "fwt", "bwt", "growth"}
     assert all(type(m[k]) is float for k in ("final_sr", "fwt", "bwt"))
     assert m["fwt"] == pytest.approx(0.70 / 6) and m["bwt"] == pytest.approx(-0.5 / 3)
+
+
+def test_an_unfinished_stream_reports_the_metrics_of_its_finished_prefix():
+    # after 3 of R4's 4 stages: the 3-task stream of R4[:3, :3] and B4[:3] (the last column is never read)
+    part = R4[:3].copy()
+    part[:, 3] = [0.9, 0.9, 0.9]
+    m = prefix_metrics(part, B4)
+    # Final SR = (0.30 + 0.70 + 0.90) / 3; FWT = 2/6 * ((0.20-0.10) + (0.10-0.05) + (0.30-0.05)) = 0.40 / 3;
+    # BWT = ((0.30-0.50) + (0.70-0.80)) / 2 = -0.15
+    assert m == pytest.approx({"tasks": 3, "final_sr": 1.9 / 3, "fwt": 0.40 / 3, "bwt": -0.15}, abs=1e-12)
+    with pytest.raises(ValueError, match="at least 2 tasks"):
+        prefix_metrics(R4[:1], B4)
 
 
 def test_fwt_uses_the_upper_triangle_only():

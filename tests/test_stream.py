@@ -393,6 +393,30 @@ def test_a_moved_stream_reads_its_files_and_memo(uninterrupted, tmp_path, monkey
     assert s.write_summary()["R"] == json.loads((uninterrupted / "summary.json").read_text())["R"]
 
 
+def test_an_unfinished_stream_summarises_its_finished_prefix(uninterrupted, tmp_path):
+    """summary.json of a stream with stages still to run holds the metrics of its finished stages' task prefix
+    (`prefix`), and the printed table says so; a finished stream has the final metrics instead."""
+    import dataclasses
+    import shutil
+
+    from conquer_rl.continual.metrics import bwt, prefix_metrics
+
+    moved = tmp_path / "run"
+    shutil.copytree(uninterrupted, moved)
+    s = Stream.open(moved)
+    assert "prefix" not in s.write_summary()
+    s.cfg = dataclasses.replace(s.cfg, tasks=s.cfg.tasks + ("1d-cube-rough",))  # the same 2 rows, of 3 tasks now
+    s.state["b"] = s.state["b"] + [0.0]
+    s.state["R"] = [row + [0.0] for row in s.state["R"]]
+    s.state["R_task"] = [row + [0.0] for row in s.state["R_task"]]
+    summary = s.write_summary()
+    assert "final_sr" not in summary
+    assert summary["prefix"] == {**prefix_metrics(s.state["R"], s.state["b"]),
+                                 "bwt_task_aware": bwt(np.array(s.state["R_task"])[:, :2])}
+    assert summary["prefix"]["final_sr"] == pytest.approx(np.mean(np.array(s.state["R"])[1, :2]))
+    assert "over its first 2 tasks, Final SR" in format_table(summary)
+
+
 def test_a_memo_from_other_physics_is_measured_again(uninterrupted, tmp_path, monkeypatch):
     """Memoised evaluations are keyed by the task's physics (`physics_fingerprint`: spec, solver settings, robot), so
     after a physics change (e.g. the contact gap) a resumed stream simulates again instead of reusing old SRs."""

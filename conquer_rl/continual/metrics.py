@@ -128,6 +128,15 @@ def growth_curve(R: Any, *, seen_only: bool = False) -> list[float]:
     return [float(x) for x in a.mean(axis=1)]
 
 
+def prefix_metrics(R: Any, b: Any) -> dict:
+    """{tasks: k, final_sr, fwt, bwt} of an unfinished stream's k finished stages (R is k x T, k >= 2): the metrics of
+    the k-task stream it began with, since R[i, j] for i, j < k does not depend on the tasks after them."""
+    a = as_matrix(R, square=False)
+    k = a.shape[0]
+    m = compute_metrics(a[:, :k], as_baseline(b, a.shape[1])[:k])
+    return {"tasks": k, "final_sr": m["final_sr"], "fwt": m["fwt"], "bwt": m["bwt"]}
+
+
 def compute_metrics(R: Any, b: Any | None = None, *, protocol: str = CONTINUAL) -> dict:
     """All metrics of one run as plain floats: {final_sr, fwt, bwt, growth} (fractions).
 

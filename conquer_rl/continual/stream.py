@@ -776,6 +776,10 @@ class Stream:
             Rt = np.array(st["R_task"], dtype=float)
             summary["bwt_task_aware"] = metrics.bwt(Rt)
             summary["final_sr_task_aware"] = metrics.final_sr(Rt)
+        elif 2 <= len(st["R"]) < len(cfg.tasks) and cfg.method != "multitask":
+            k = len(st["R"])
+            summary["prefix"] = {**metrics.prefix_metrics(R, b),
+                                 "bwt_task_aware": metrics.bwt(np.array(st["R_task"], dtype=float)[:, :k])}
         write_json(self.out / "summary.json", summary)
         return summary
 
@@ -804,6 +808,10 @@ def format_table(summary: dict) -> str:
         lines += ["", f"Final SR {100 * summary['final_sr']:.1f}%   FWT {pct('fwt')}   BWT {pct('bwt')}"
                   + ("   (one jointly trained policy: no stage order, so no FWT or BWT)" if joint
                      else f"   (task-aware BWT {pct('bwt_task_aware')})")]
+    if "prefix" in summary:
+        p = summary["prefix"]
+        lines += ["", f"unfinished: over its first {p['tasks']} tasks, Final SR {100 * p['final_sr']:.1f}%   FWT "
+                  f"{100 * p['fwt']:+.1f}%   BWT {100 * p['bwt']:+.1f}%   (task-aware BWT {100 * p['bwt_task_aware']:+.1f}%)"]
     last = summary.get("eval_routes", {}).get(str(len(summary["R"]) - 1))
     if last and any(last):
         own = summary.get("entry_of_task", {})
