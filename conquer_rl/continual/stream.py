@@ -811,7 +811,8 @@ def format_table(summary: dict) -> str:
     if "prefix" in summary:
         p = summary["prefix"]
         lines += ["", f"unfinished: over its first {p['tasks']} tasks, Final SR {100 * p['final_sr']:.1f}%   FWT "
-                  f"{100 * p['fwt']:+.1f}%   BWT {100 * p['bwt']:+.1f}%   (task-aware BWT {100 * p['bwt_task_aware']:+.1f}%)"]
+                  f"{100 * p['fwt']:+.1f}%   BWT {100 * p['bwt']:+.1f}%   "
+                  f"(task-aware BWT {100 * p['bwt_task_aware']:+.1f}%)"]
     last = summary.get("eval_routes", {}).get(str(len(summary["R"]) - 1))
     if last and any(last):
         own = summary.get("entry_of_task", {})
