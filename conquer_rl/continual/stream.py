@@ -366,13 +366,13 @@ class Stream:
 
     # ---- the run -------------------------------------------------------------------------------------------------
     def run(self) -> dict:
-        t0 = self._wall_mark = time.perf_counter()
+        self._wall_mark = time.perf_counter()
         joint = self.cfg.method == "multitask"
         stages = ["base"] + (["joint"] if joint else [f"{i:02d}-{t}" for i, t in enumerate(self.cfg.tasks)])
         if self.cfg.eval_workers > 1 and any(s not in self.state["done"] for s in stages):
             self._open_pool().prepare(self.cfg.eval_episodes, self.cfg.eval_seed)
         try:
-            self._run_stages(stages, t0)
+            self._run_stages(stages)
         except BaseException:  # a SIGTERM'd stage (`StopRequested`) included: its seconds count in wall_s too
             self.close(finish=False)
             self._save_wall_time()
@@ -380,11 +380,11 @@ class Stream:
         self.close()
         return self.write_summary()
 
-    def _run_stages(self, stages: list[str], t0: float) -> None:
+    def _run_stages(self, stages: list[str]) -> None:
         for k, stage in enumerate(stages):
             if stage in self.state["done"]:
                 continue
-            elapsed = time.perf_counter() - t0
+            elapsed = time.perf_counter() - self._call_start  # the clock `time_limit_s` reads
             self.log(f"[stream] stage {k}/{len(stages) - 1} {stage} ({self.cfg.method}); "
                      f"{elapsed:.0f} s this call")
             if stage == "base":
