@@ -823,7 +823,7 @@ def test_a_stopped_call_counts_its_seconds_and_keeps_the_last_finished_state(uni
     before = json.loads((tmp_path / "run" / "state.json").read_text())
     s = Stream.open(tmp_path / "run", log=lambda *_: None)
 
-    def stopped_mid_stage(stages, t0):
+    def stopped_mid_stage(stages):
         s.state["routes"].append({"task": "unfinished", "source": None})
         time.sleep(0.3)
         raise KeyboardInterrupt
