@@ -239,10 +239,16 @@ def test_a_run_begun_before_a_speed_only_setting_existed_resumes(uninterrupted, 
 
 
 GPU_STREAM = Path(__file__).resolve().parents[1] / "results/gpu/canonical14-conquer-s0"
-# the README's resume command (GPU stream), with the `--device cuda` that benchmarks/gpu_stream.sh adds
-GPU_STREAM_ARGS = "stream --device cuda " + re.search(
-    r"`RUNS=\S+ LIMIT=\d+ bash benchmarks/gpu_stream.sh canonical14-conquer-s0 ([^`]+)`",
-    (GPU_STREAM.parents[2] / "README.md").read_text()).group(1)
+
+
+def readme_stream_args(name: str) -> str:
+    """The README's resume command of the GPU stream `name`, with the `--device cuda` that gpu_stream.sh adds."""
+    return "stream --device cuda " + re.search(
+        rf"`RUNS=\S+ LIMIT=\d+ bash benchmarks/gpu_stream.sh {name} ([^`]+)`",
+        (GPU_STREAM.parents[2] / "README.md").read_text()).group(1)
+
+
+GPU_STREAM_ARGS = readme_stream_args("canonical14-conquer-s0")
 
 
 def test_the_committed_gpu_stream_resumes_with_its_documented_command(tmp_path):
@@ -274,9 +280,7 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
 
     monkeypatch.setattr(stream_mod, "train", forbidden)
     monkeypatch.setattr(stream_mod, "evaluate_skill", forbidden)
-    cmd = re.search(r"`RUNS=\S+ LIMIT=\d+ bash benchmarks/gpu_stream.sh canonical14-conquer-std03-s0 ([^`]+)`",
-                    (GPU_STREAM.parents[2] / "README.md").read_text()).group(1)
-    args = build_parser().parse_args(("stream --device cuda " + cmd).split())
+    args = build_parser().parse_args(readme_stream_args("canonical14-conquer-std03-s0").split())
     assert args.stage_init_std == 0.3
     s = Stream(stream_config(args), tmp_path / "restarted", log=lambda *_: None,
                base_from=GPU_STREAM.parents[2] / args.base_from)
@@ -290,11 +294,9 @@ def test_the_restarted_gpu_stream_resumes_with_its_documented_command(tmp_path):
     from conquer_rl.cli import build_parser, stream_config
 
     committed = GPU_STREAM.parent / "canonical14-conquer-std03-s0" / "state.json"
-    cmd = re.search(r"`RUNS=\S+ LIMIT=\d+ bash benchmarks/gpu_stream.sh canonical14-conquer-std03-s0 ([^`]+)`",
-                    (GPU_STREAM.parents[2] / "README.md").read_text()).group(1)
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "state.json").write_bytes(committed.read_bytes())
-    args = build_parser().parse_args(("stream --device cuda " + cmd).split())
+    args = build_parser().parse_args(readme_stream_args("canonical14-conquer-std03-s0").split())
     s = Stream(stream_config(args), tmp_path / "run", log=lambda *_: None)
     assert s.state == json.loads(committed.read_text()) and len(s.state["done"]) >= 6  # base and stages 00-04
 

@@ -302,13 +302,14 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
                     notes.append(f"{p}: stored {k}={a:.6f} differs from {b:.6f} recomputed from R and b; "
                                  "the report uses the recomputed value")
             if not rr.finished:
-                pre = (prefix_metrics(rr.R, rr.b) if len(rr.R) >= 2 and rr.b is not None
-                       and rr.protocol != FINAL_ONLY else None)
-                notes.append(f"{p}: stream unfinished ({len(rr.R)} of {len(rr.task_ids)} stages); only its growth "
-                             "curve is reported" + ("" if pre is None else
-                             f"; over its first {pre['tasks']} tasks (the {pre['tasks']}-task stream it began with):"
-                             f" Final SR {100 * pre['final_sr']:.1f}%, FWT {100 * pre['fwt']:+.1f}%, BWT "
-                             f"{100 * pre['bwt']:+.1f}%"))
+                note = (f"{p}: stream unfinished ({len(rr.R)} of {len(rr.task_ids)} stages); only its growth curve is "
+                        "reported")
+                if len(rr.R) >= 2 and rr.b is not None and rr.protocol != FINAL_ONLY:
+                    pre = prefix_metrics(rr.R, rr.b)
+                    note += (f"; over its first {pre['tasks']} tasks (the {pre['tasks']}-task stream it began with): "
+                             f"Final SR {100 * pre['final_sr']:.1f}%, FWT {100 * pre['fwt']:+.1f}%, BWT "
+                             f"{100 * pre['bwt']:+.1f}%")
+                notes.append(note)
             runs.append((p, rr))
     task_ids = runs[0][1].task_ids
     for p, r in runs[1:]:

@@ -17,7 +17,6 @@ import dataclasses
 import json
 import random
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..mappo import MappoConfig, comparable_mappo
-from ..skills import BACKBONE_FORMAT, SKILL_FORMAT, read_artifact, write_skill_file
+from ..skills import BACKBONE_FORMAT, SKILL_FORMAT, read_artifact, tensor_hash, write_skill_file
 from ..train import (BASE_MIX, EvalEnvs, TrainConfig, card_name, config_changes, describe_changes, evaluate_skill,
                      latest_checkpoint, train, write_json)
 from . import metrics
@@ -544,37 +543,38 @@ class Stream:
                  f"{time.perf_counter() - t0:.1f} s")
 
     def _eval_key(self, skill: str, task: str) -> str:
+        return self._eval_key_of(_content_digest(skill, SKILL_FORMAT), task)
+
+    def _eval_key_of(self, skill_digest: str, task: str) -> str:
+        """The memo key of an evaluation, from the skill's tensor digest (16 hex of `tensor_hash`)."""
         from conquer_sim.scene import physics_fingerprint
         from conquer_sim.tasks import get_task
 
-        return (f"{_content_digest(skill, SKILL_FORMAT)}|{_content_digest(self.backbone, BACKBONE_FORMAT)}|{task}|"
+        return (f"{skill_digest}|{_content_digest(self.backbone, BACKBONE_FORMAT)}|{task}|"
                 f"{physics_fingerprint(get_task(task))}|{self.cfg.eval_seed}|{self.cfg.eval_episodes}")
 
     def measured_sr(self, source_task: str, task: str, simulate: bool = False) -> float | None:
         """The SR this stream measured for the library entry of `source_task` (its current revision, as routing
         evaluated it) on `task`, or for `task`'s own skill when the two are the same; None if it never ran that
         evaluation, unless `simulate` runs it now (with the stream's episodes and seed, memoised in `evals.json`).
-        Without `simulate` nothing is written into the run: an entry's skill file goes to a temporary folder (the memo
-        key holds its tensors' digest, not its path)."""
-        if source_task == task and self.skill_of(task):
-            return self._measured(Path(self.skill_of(task)), task, simulate)
-        entry_id = self.state.get("entry_of_task", {}).get(source_task)
-        if entry_id is None:
-            return None
-        entry = self.library.get(entry_id)
-        if simulate:
-            return self._measured(self.routing_file(entry), task, simulate)
-        with tempfile.TemporaryDirectory() as tmp:
-            skill = Path(tmp) / "skill.safetensors"
-            self.write_entry_skill(entry, skill)
-            return self._measured(skill, task, simulate)
-
-    def _measured(self, skill: Path, task: str, simulate: bool) -> float | None:
-        if not skill.is_file():
-            return None
-        if simulate:  # the memo when there is one, else a simulation
-            return self.success_rate(str(skill), task)
-        hit = self._evals.get(self._eval_key(str(skill), task))
+        Without `simulate` nothing is written into the run: an entry's memo key comes from its tensors in the
+        library."""
+        own = self.skill_of(task) if source_task == task else None
+        if own:
+            if not Path(own).is_file():
+                return None
+            if simulate:  # the memo when there is one, else a simulation
+                return self.success_rate(own, task)
+            digest = _content_digest(own, SKILL_FORMAT)
+        else:
+            entry_id = self.state.get("entry_of_task", {}).get(source_task)
+            if entry_id is None:
+                return None
+            entry = self.library.get(entry_id)
+            if simulate:
+                return self.success_rate(str(self.routing_file(entry)), task)
+            digest = tensor_hash(self.library.load_tensors(entry.id))[:16]  # as the routing file would carry
+        hit = self._evals.get(self._eval_key_of(digest, task))
         return None if hit is None else hit["sr"]
 
     def _task_stage(self, i: int) -> None:
@@ -776,7 +776,7 @@ class Stream:
             Rt = np.array(st["R_task"], dtype=float)
             summary["bwt_task_aware"] = metrics.bwt(Rt)
             summary["final_sr_task_aware"] = metrics.final_sr(Rt)
-        elif 2 <= len(st["R"]) < len(cfg.tasks) and cfg.method != "multitask":
+        elif 2 <= len(st["R"]) < len(cfg.tasks):
             k = len(st["R"])
             summary["prefix"] = {**metrics.prefix_metrics(R, b),
                                  "bwt_task_aware": metrics.bwt(np.array(st["R_task"], dtype=float)[:, :k])}
