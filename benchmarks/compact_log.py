@@ -4,9 +4,11 @@ iterations of blocks would take 11 MB of the 64 MiB a call may carry. TensorBoar
 
     ... | python3 benchmarks/compact_log.py >> stream.log
 
-An iteration's line: `[it 279/297] steps/s=170652 collect=1.096s learn=0.057s value_loss=12.0790 ... eta=0:09:07`
-(`Metrics/` is dropped from metric names; total steps, elapsed time and the per-term `Episode_Reward/` values are left
-out).
+An iteration's line: `[it 279/297] steps/s=170652 collect=1.096s learn=0.057s value_loss=12.0790 ... it_time=1.10s`
+(`Metrics/` is dropped from metric names; total steps, elapsed time, the per-term `Episode_Reward/` values and rsl-rl's
+ETA are left out: a stage trains in chunks of `learn()` calls, and rsl-rl 5.5 divides the time of every chunk so far
+by the iterations of the current one, so its ETA read 2:59:53 for 25 iterations of 1.15 s at stop 46; the stream's
+own progress line gives the stage's ETA).
 """
 
 from __future__ import annotations
@@ -17,9 +19,9 @@ import sys
 NAMES = {"Steps per second": "steps/s", "Collection time": "collect", "Learning time": "learn",
          "Mean value loss": "value_loss", "Mean surrogate loss": "surrogate", "Mean entropy loss": "entropy",
          "Mean reward": "reward", "Mean episode length": "ep_len", "Mean action std": "std",
-         "Iteration time": "it_time", "ETA": "eta"}
+         "Iteration time": "it_time"}
 """rsl-rl's names of a block's values, as the compact line writes them."""
-DROPPED = {"Total steps", "Time elapsed", "Computation"}
+DROPPED = {"Total steps", "Time elapsed", "Computation", "ETA"}
 HEADER = re.compile(r"Learning iteration (\d+/\d+)")
 RULE = re.compile(r"^\s*[#-]{20,}\s*$")
 VALUE = re.compile(r"^\s*([^:]+?):\s+(.*?)\s*$")

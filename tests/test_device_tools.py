@@ -128,7 +128,7 @@ def test_gpu_stream_call_continues_on_a_warm_machine_and_returns_only_what_resum
         "s/stages/01-b/train/model_1.pt"]  # a finished stage's TensorBoard events packed, an unfinished one's as they are
     # rsl-rl's console block of an iteration is one line of the log (the log is carried with every later call)
     assert first["s/stream.log"] == ("[stream] call 0\n[it 0/2] steps/s=1000 reward=1.50 success_rate=0.2500 "
-                                     "it_time=0.10s eta=0:00:01\n")
+                                     "it_time=0.10s\n")  # rsl-rl's ETA is wrong across chunks
     # the unfinished stage's library backup only while it differs from the library (the stage wrote its entry)
     assert first["s/library/index.json"] == "entry of 00-a" and "s/library.before-01-b/index.json" not in first
     (root / "results" / "gpu" / "s" / "evals.json").write_text("stale")  # a warm machine's copy wins
