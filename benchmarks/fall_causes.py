@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from conquer_rl.train import load_policy
+from conquer_rl.train import card_name, load_policy
 from conquer_sim import quiet_warp
 from conquer_sim.env import PushEnv
 from conquer_sim.mdp import terminations as term
@@ -27,11 +27,12 @@ def main():
     ap.add_argument("--skill", required=True)
     ap.add_argument("--backbone", default=None, help="default: backbone.safetensors beside the skill")
     ap.add_argument("--seed", type=int, default=10_000, help="env seed (the stream's evaluation seed)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (the same seeds on both compare their physics)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     quiet_warp()
-    env = PushEnv(a.task, num_envs=a.worlds, device="cpu", seed=a.seed, compile=False)
-    policy = load_policy(a.skill, a.task, a.backbone, "cpu").merged_net()
+    env = PushEnv(a.task, num_envs=a.worlds, device=a.device, seed=a.seed, compile=False)
+    policy = load_policy(a.skill, a.task, a.backbone, a.device).merged_net()
     E, n = env.num_envs, env.num_robots
     names = env.scene.body_names
     base = [names.index("base")]
@@ -52,7 +53,7 @@ def main():
         height = (st.base_pos[..., 2] - env.scene.height_at(st.base_pos[..., :2])).min(-1).values
         x, y, z, w = st.base_quat.unbind(-1)  # xyzw; the body x axis' world z is 2 (xz - wy)
         pitch = torch.rad2deg(-torch.asin((2.0 * (x * z - w * y)).clamp(-1.0, 1.0))).max(-1).values
-        running = torch.tensor([e is None for e in first_end])
+        running = torch.tensor([e is None for e in first_end], device=pitch.device)
         pitches.append(pitch[running])
         ends = env._evaluate_step()[3]
         info = env._record_episode_ends(*ends)
@@ -71,13 +72,14 @@ def main():
             break
     falls = [e for e in first_end if e and e["end"] == "fall"]
     summary = {
-        "task": a.task, "skill": a.skill, "worlds": E, "seed": a.seed, "wall_s": round(time.perf_counter() - t0, 1),
+        "task": a.task, "skill": a.skill, "worlds": E, "seed": a.seed, "device": card_name(a.device),
+        "wall_s": round(time.perf_counter() - t0, 1),
         "ends": {k: sum(1 for e in first_end if e and e["end"] == k) for k in ("success", "fall", "time_out")},
         "falls_with": {k: sum(e[k] for e in falls) for k in ("base_contact", "thigh_contact", "tilt")},
         "falls_by_thigh_contact_only": sum(e["thigh_contact"] and not e["base_contact"] and not e["tilt"] for e in falls),
         "fall_steps": sorted(e["step"] for e in falls),
         "pitch_deg_p10_p50_p90": [round(float(v), 1) for v in torch.quantile(
-            torch.cat(pitches), torch.tensor([0.1, 0.5, 0.9]))],
+            torch.cat(pitches).cpu(), torch.tensor([0.1, 0.5, 0.9]))],
         "fall_pitch_deg": sorted(e["pitch_deg"] for e in falls),
         "worlds_detail": first_end,
     }
