@@ -27,7 +27,7 @@ def main():
     ap.add_argument("--skill", required=True)
     ap.add_argument("--backbone", default=None, help="default: backbone.safetensors beside the skill")
     ap.add_argument("--seed", type=int, default=10_000, help="env seed (the stream's evaluation seed)")
-    ap.add_argument("--device", default="cpu", help="cpu or cuda (the same seeds on both compare their physics)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (one seed draws other episodes on each: torch's CPU and CUDA generators differ)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     quiet_warp()

@@ -16,7 +16,8 @@ import pytest
 import torch
 
 from conquer_rl.continual import metrics
-from conquer_rl.continual.stream import Stream, StreamConfig, format_table, stream_eta
+from conquer_rl.continual.stream import (Stream, StreamConfig, format_table, iteration_seconds_guess, stream_eta,
+                                        stream_eta_by_task)
 from conquer_rl.library import SkillLibrary
 from conquer_rl.mappo import MappoConfig
 from conquer_rl.skills import SKILL_FORMAT, read_artifact
@@ -124,11 +125,36 @@ def test_summary_carries_the_descriptors_and_queries_the_report_maps(uninterrupt
     assert f"{len(s['descriptors'])} descriptors from summary.json, 2 queries" in note
 
 
-def test_eta_is_the_mean_stage_time_over_every_call():
+def test_eta_before_a_task_stage_is_the_mean_stage_time_over_every_call():
     """The stream's wall seconds over all its calls per finished stage, times the stages left (a resumed stage's
     earlier seconds count: the GPU stream's ETA after resumed stages used to be about half the real time)."""
     assert stream_eta(3000.0, 6, 9) == 4500.0
     assert stream_eta(40.0, 0, 3) == 120.0  # before any stage finished: the elapsed time per stage
+
+
+def test_eta_by_task_scales_with_team_size_and_terrain():
+    """Finished stages' s per iteration: 1-robot flat 0.5, 2-robot flat 0.8, 1-robot rough 0.75. Hand-computed
+    guesses: a matching stage's mean; a line through (1, 0.5) and (2, 0.8) gives 1.1 s for 3 robots on flat; one
+    robot count on rough scales in proportion (2 robots: 1.5 s); no stage on the terrain: the mean per robot."""
+    finished = [(1, "flat", 0.5), (2, "flat", 0.8), (1, "rough", 0.75)]
+    assert iteration_seconds_guess(finished, 2, "flat") == pytest.approx(0.8)
+    assert iteration_seconds_guess(finished, 3, "flat") == pytest.approx(1.1)
+    assert iteration_seconds_guess(finished, 2, "rough") == pytest.approx(1.5)
+    assert iteration_seconds_guess(finished, 2, "stairs") == pytest.approx(2 * (0.5 + 0.4 + 0.75) / 3)
+    # 500 iterations of a 3-robot flat and a 2-robot rough stage, 60 s of evaluations each
+    assert stream_eta_by_task(finished, [(3, "flat"), (2, "rough")], 500, 60.0) == pytest.approx(550 + 750 + 120)
+
+
+def test_stream_eta_reads_the_finished_stages_training_time(uninterrupted):
+    """With the last stage taken out of `done`, the run's ETA is that stage's guess from the first stage's
+    `train/summary.json` (1 robot on flat, so 2 robots on flat scale in proportion) plus the mean evaluation time."""
+    stream = Stream.open(uninterrupted, log=lambda m: None)
+    stages = ["base"] + [f"{i:02d}-{t}" for i, t in enumerate(TASKS)]
+    stream.state["done"] = stages[:2]
+    first = json.loads((uninterrupted / "stages" / stages[1] / "train" / "summary.json").read_text())
+    spi = first["train_s"] / first["iterations"]
+    expected = 2 * 2 * spi + float(np.mean(stream.state["evaluation_seconds"]))
+    assert stream._eta(stages) == pytest.approx(expected)
 
 
 def test_old_adapters_stay_bit_identical(uninterrupted):

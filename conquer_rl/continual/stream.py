@@ -74,10 +74,35 @@ def resolve_stream(stream: str) -> tuple[str, ...]:
 
 
 def stream_eta(wall_s: float, done: int, remaining: int) -> float:
-    """Seconds left (s): the mean wall time of the finished stages, over every call of the stream (`wall_s` of
-    state.json), times the stages left. (Counting this call alone underestimated by up to half: a call that
-    finishes a stage an earlier call had mostly trained looks like a short stage.)"""
+    """Seconds left (s) before any task stage has finished: the mean wall time of the finished stages, over every
+    call of the stream (`wall_s` of state.json), times the stages left."""
     return remaining * wall_s / max(1, done)
+
+
+def iteration_seconds_guess(finished: list[tuple[int, str, float]], num_robots: int, terrain: str) -> float:
+    """Guessed training seconds per iteration (s) of a task with `num_robots` robots on `terrain`, from the finished
+    task stages' (robots, terrain, s per iteration): their mean where robots and terrain match; else, on the same
+    terrain, a least-squares line in the robot count (proportional to it while one count is known); else the mean
+    over all finished stages per robot, times the robots.
+    Why: on the GPU a 2-robot rough stage cost 1.7x a 1-robot one per iteration (stop 46), so the mean over
+    finished stages underestimated the 2- and 3-robot remainder."""
+    same = [s for n, t, s in finished if (n, t) == (num_robots, terrain)]
+    if same:
+        return float(np.mean(same))
+    on_terrain = [(n, s) for n, t, s in finished if t == terrain]
+    if len({n for n, _ in on_terrain}) >= 2:
+        slope, intercept = np.polyfit([n for n, _ in on_terrain], [s for _, s in on_terrain], 1)
+        return float(max(intercept + slope * num_robots, min(s for _, s in on_terrain)))
+    pool = on_terrain or [(n, s) for n, _, s in finished]
+    return float(np.mean([s / n for n, s in pool]) * num_robots)
+
+
+def stream_eta_by_task(finished: list[tuple[int, str, float]], remaining: list[tuple[int, str]], iterations: int,
+                       evaluation_s: float) -> float:
+    """Seconds left (s): each remaining task stage's guessed training time (`iteration_seconds_guess` times
+    `iterations`) plus `evaluation_s`, the mean seconds a finished stage spent after training (its own evaluation,
+    library update and row of R). Environment builds and compiles of later calls are not counted."""
+    return sum(iterations * iteration_seconds_guess(finished, n, t) + evaluation_s for n, t in remaining)
 
 
 @dataclass
@@ -393,8 +418,27 @@ class Stream:
             else:
                 self._task_stage(k - 1)
             self._commit(stage)
-            eta = stream_eta(self.state["wall_s"], len(self.state["done"]), len(stages) - len(self.state["done"]))
-            self.log(f"[stream] finished {stage}; ETA {eta:.0f} s")
+            self.log(f"[stream] finished {stage}; ETA {self._eta(stages):.0f} s")
+
+    def _eta(self, stages: list[str]) -> float:
+        """Seconds left (s) in the stream: by task (`stream_eta_by_task`, from the finished task stages' training
+        seconds per iteration in their `train/summary.json`) once one has finished, else by stage (`stream_eta`)."""
+        from conquer_sim.tasks import get_task
+
+        finished = []
+        for stage in self.state["done"]:
+            summary = self.out / "stages" / stage / "train" / "summary.json"
+            if stage in ("base", "joint") or not summary.is_file():
+                continue
+            train = json.loads(summary.read_text())
+            spec = get_task(stage.split("-", 1)[1])
+            finished.append((spec.num_robots, spec.terrain.kind, train["train_s"] / train["iterations"]))
+        left = [s for s in stages if s not in self.state["done"]]
+        if not finished or any(s in ("base", "joint") for s in left):
+            return stream_eta(self.state["wall_s"], len(self.state["done"]), len(left))
+        specs = [get_task(s.split("-", 1)[1]) for s in left]
+        return stream_eta_by_task(finished, [(p.num_robots, p.terrain.kind) for p in specs], self.cfg.budget,
+                                  float(np.mean(self.state.get("evaluation_seconds") or [0.0])))
 
     def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None, init_std=None) -> TrainConfig:
         # the stream evaluates every skill itself (eval_episodes=0); a stage that may be resumed on a GPU writes its
