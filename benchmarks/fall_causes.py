@@ -28,10 +28,12 @@ def main():
     ap.add_argument("--backbone", default=None, help="default: backbone.safetensors beside the skill")
     ap.add_argument("--seed", type=int, default=10_000, help="env seed (the stream's evaluation seed)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda (one seed draws other episodes on each: torch's CPU and CUDA generators differ)")
+    ap.add_argument("--host-draws", action="store_true",
+                    help="draw the episodes on the CPU generator, so cuda runs the CPU's episodes of --seed")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     quiet_warp()
-    env = PushEnv(a.task, num_envs=a.worlds, device=a.device, seed=a.seed, compile=False)
+    env = PushEnv(a.task, num_envs=a.worlds, device=a.device, seed=a.seed, compile=False, host_draws=a.host_draws)
     policy = load_policy(a.skill, a.task, a.backbone, a.device).merged_net()
     E, n = env.num_envs, env.num_robots
     names = env.scene.body_names
@@ -72,7 +74,8 @@ def main():
             break
     falls = [e for e in first_end if e and e["end"] == "fall"]
     summary = {
-        "task": a.task, "skill": a.skill, "worlds": E, "seed": a.seed, "device": card_name(a.device),
+        "task": a.task, "skill": a.skill, "worlds": E, "seed": a.seed, "host_draws": a.host_draws,
+        "device": card_name(a.device),
         "wall_s": round(time.perf_counter() - t0, 1),
         "ends": {k: sum(1 for e in first_end if e and e["end"] == k) for k in ("success", "fall", "time_out")},
         "falls_with": {k: sum(e[k] for e in falls) for k in ("base_contact", "thigh_contact", "tilt")},

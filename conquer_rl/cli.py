@@ -85,7 +85,8 @@ def _cmd_eval(args) -> int:
     from .train import evaluate_skill
 
     quiet_warp()
-    r = evaluate_skill(args.skill, args.task, args.episodes, args.device, args.seed, args.backbone)
+    r = evaluate_skill(args.skill, args.task, args.episodes, args.device, args.seed, args.backbone,
+                       host_draws=args.host_draws)
     if args.json:
         print(json.dumps(r, indent=1))
     else:
@@ -227,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=10_000, help="evaluation seed (fixed for comparable numbers)")
     e.add_argument("--backbone", help="backbone file (default: backbone.safetensors beside the skill)")
     e.add_argument("--device", default="cpu")
+    e.add_argument("--host-draws", action="store_true",
+                   help="draw the episodes on the CPU generator: a CUDA evaluation then starts from the episodes a "
+                        "CPU one draws from the same seed (the default draws on the device, as the stream does)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
 

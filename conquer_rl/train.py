@@ -488,12 +488,13 @@ class EvalEnvs:
 
 @torch.inference_mode()
 def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: bool = False,
-                 envs: EvalEnvs | None = None) -> dict:
+                 envs: EvalEnvs | None = None, host_draws: bool = False) -> dict:
     """One episode in each of `episodes` parallel worlds with the deterministic `policy` ((B, D) -> (B, A) means,
     compact layout), starting from the states drawn with `seed`; returns successes, SR, its 95% interval and the
     mean episode return, plus per-episode motion facts (object displacement m, yaw change rad, final distance to the
     target m, largest tilt rad, duration s, success) when `facts`. `envs` reuses its env for the task (a fresh env
-    is built and dropped otherwise); the result is the same either way."""
+    is built and dropped otherwise); the result is the same either way. `host_draws` (fresh envs only) draws the
+    episodes on the CPU generator, so a CUDA evaluation starts from the CPU's episodes of `seed` (`PushEnv`)."""
     from conquer_sim.env import PushEnv
     from conquer_sim.mdp.math import yaw_of
 
@@ -501,8 +502,10 @@ def run_episodes(policy, task, episodes: int, device: str, seed: int, facts: boo
     # or a reused one reseeded. A reused env drifted until stop 2 found the cause: the first observation after a
     # reset carried the previous episode's contacts (fixed in PushEnv: `contact_stale`).
     if envs is None:
-        env = PushEnv(task, num_envs=episodes, device=device, seed=seed, compile=False)
+        env = PushEnv(task, num_envs=episodes, device=device, seed=seed, compile=False, host_draws=host_draws)
         obs = env.reset()
+    elif host_draws:
+        raise ValueError("host_draws needs a fresh env (envs=None): EvalEnvs' reused envs draw on the device")
     else:
         env, obs = envs.start(task, episodes, seed)
     E, n = env.num_envs, env.num_robots
@@ -589,10 +592,12 @@ def load_policy(skill: str, task: str, backbone: str | None = None, device: str 
 
 
 def evaluate_skill(skill: str, task: str, episodes: int = 128, device: str = "cpu", seed: int = 10_000,
-                   backbone: str | None = None, facts: bool = False, envs: EvalEnvs | None = None) -> dict:
+                   backbone: str | None = None, facts: bool = False, envs: EvalEnvs | None = None,
+                   host_draws: bool = False) -> dict:
     """`run_episodes` of a skill file's deterministic policy (backbone + skill merged)."""
     actor = load_policy(skill, task, backbone, device)
-    return run_episodes(actor.merged_net().to(device), task, episodes, device, seed, facts=facts, envs=envs)
+    return run_episodes(actor.merged_net().to(device), task, episodes, device, seed, facts=facts, envs=envs,
+                        host_draws=host_draws)
 
 
 def export_skill(skill: str, task: str, out_dir, backbone: str | None = None) -> dict:

@@ -94,7 +94,7 @@ class PushEnv:
                  events: ev.EventConfig | None = None, reward_cfg: rew.RewardConfig | None = None,
                  settings: SolverSettings | None = None, use_graph: bool = True,
                  check_actions: bool | str = True,
-                 compile: bool | None = None):
+                 compile: bool | None = None, host_draws: bool = False):
         self.spec = get_task(spec) if isinstance(spec, str) else spec
         self.num_envs = num_envs or self.spec.default_num_envs
         self.num_robots = self.spec.num_robots
@@ -110,6 +110,10 @@ class PushEnv:
         self.sim = Simulator(self.scene, use_graph=use_graph, external_wrenches=False)
         self.device = self.sim.view(self.sim.state_0.body_q).device
         self._closed = False
+        self.host_draws = host_draws
+        """Draw the episodes' random numbers with a CPU generator and copy them to the device: one seed then gives the
+        same episodes on CPU and CUDA, whose generators (mt19937, Philox) draw different numbers from one seed.
+        Off by default (training and the stream's evaluations draw on the device); on CPU it changes nothing."""
         self._init_buffers(seed)
         compile = self.device.type == "cuda" if compile is None else compile
         self._evaluate_step = fused(self._evaluate, compile)
@@ -131,7 +135,7 @@ class PushEnv:
     def _init_buffers(self, seed: int):
         s, dev, E, n = self.scene, self.device, self.num_envs, self.num_robots
         t = lambda a, dtype=torch.long: torch.as_tensor(np.asarray(a), dtype=dtype, device=dev)  # noqa: E731
-        self.generator = torch.Generator(device=dev)
+        self.generator = torch.Generator(device="cpu" if self.host_draws else dev)
         self.generator.manual_seed(seed)
         self.body_q = self.sim.view(self.sim.state_0.body_q)
         self.body_qd = self.sim.view(self.sim.state_0.body_qd)
@@ -218,12 +222,17 @@ class PushEnv:
         The random draws are eager (one generator stream, compiled or not), the sampling and buffer resets one
         compiled unit on CUDA, the simulator's reset Warp kernels."""
         E, n = self.num_envs, self.num_robots
-        draw = lambda *shape: torch.rand(shape, generator=self.generator, device=self.device)  # noqa: E731
+        draw = self.draw
         u_yaw, u_x, u_y, u_ryaw = draw(E), draw(E, n), draw(E, n), draw(E, n)
         u_target = draw(E) if self.spec.target.kind == "ring" else draw(E, 2)
         q = self._start_episodes(mask, u_yaw, u_x, u_y, u_ryaw, u_target)
         self.sim.reset_worlds(mask, joint_q=q, joint_qd=self._zero_qd)
         ev.apply_reset(self, mask)
+
+    def draw(self, *shape: int) -> torch.Tensor:
+        """Uniform [0, 1) numbers of `shape` from the env's generator, on the env's device (`host_draws`)."""
+        u = torch.rand(shape, generator=self.generator, device=self.generator.device)
+        return u.to(self.device)
 
     def _new_episodes(self, mask, u_yaw, u_x, u_y, u_ryaw, u_target) -> torch.Tensor:
         """From uniform draws in [0, 1): the new episodes' joint coordinates (returned), targets and cleared

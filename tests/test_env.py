@@ -251,6 +251,23 @@ def test_reseeded_env_replays_a_fresh_env(task):
         assert torch.equal(fresh.sim.view(getattr(model_f, name)), reused.sim.view(getattr(model_r, name))), name
 
 
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs a GPU"))])
+def test_host_draws_give_the_cpu_episodes_of_a_seed(device):
+    """`host_draws`: an env on `device` starts from the episodes (robot and object poses, target, redrawn masses)
+    that a CPU env draws from the same seed. Torch's CUDA generator draws other numbers from a seed than its CPU
+    one, so without it a CPU and a CUDA evaluation with one seed run different episodes."""
+    cpu = PushEnv("2d-cuboid-flat-point-mini", num_envs=5, seed=7, events=RANDOM_EVENTS, compile=False)
+    env = PushEnv("2d-cuboid-flat-point-mini", num_envs=5, device=device, seed=7, events=RANDOM_EVENTS,
+                  compile=False, host_draws=True)
+    assert env.generator.device.type == "cpu"
+    for name in ("target_pos", "body_q", "object_mass"):
+        a, b = getattr(cpu, name), getattr(env, name).cpu()
+        assert torch.allclose(a, b, atol=1e-5), name
+    assert not torch.equal(cpu.target_pos, PushEnv("2d-cuboid-flat-point-mini", num_envs=5, seed=8,
+                                                   compile=False).target_pos)  # the draws do depend on the seed
+
+
 @pytest.mark.parametrize("task", ["3d-tri-rough-point-mini", "2d-cuboid-flat"])
 def test_cpu_graph_steps_as_eager(task):
     """On CPU each control step is replayed from Warp's CPU capture (`Simulator.step`), as on CUDA from a CUDA

@@ -128,6 +128,10 @@ def test_evaluation_in_a_reused_env_equals_one_in_a_fresh_env(small_run):
     other = run_episodes(lambda x: torch.ones(x.shape[0], 3), short, 6, "cpu", seed=3, envs=envs)
     reused = run_episodes(policy, short, 6, "cpu", seed=10_000, facts=True, envs=envs)
     assert len(envs._envs) == 1 and reused == fresh and other != fresh
+    # host draws are the CPU's draws: on CPU the same evaluation; reused envs draw on the device, so they refuse
+    assert run_episodes(policy, short, 6, "cpu", seed=10_000, facts=True, host_draws=True) == fresh
+    with pytest.raises(ValueError, match="fresh env"):
+        run_episodes(policy, short, 6, "cpu", seed=10_000, envs=envs, host_draws=True)
 
 
 def test_eval_and_export(small_run, tmp_path, capsys):
@@ -137,6 +141,8 @@ def test_eval_and_export(small_run, tmp_path, capsys):
     assert r["episodes"] == 4 and 0.0 <= r["sr"] <= 1.0 and r["ci95"][0] <= r["sr"] <= r["ci95"][1]
     assert cli(["eval", "--skill", skill, "--task", TASK, "--episodes", "4"]) == 0
     assert "95% CI" in capsys.readouterr().out
+    assert cli(["eval", "--skill", skill, "--task", TASK, "--episodes", "4", "--host-draws", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["successes"] == r["successes"]
     x = export_skill(skill, "2d-cuboid-flat-point-mini", tmp_path / "export")  # one skill, any team size
     assert x["jit_max_abs_diff"] < 1e-5
     assert x["onnx_max_abs_diff"] is not None and x["onnx_max_abs_diff"] < 1e-4

@@ -32,7 +32,7 @@ class EventConfig:
 
 
 def _uniform(env, shape, lo, hi):
-    return torch.rand(shape, generator=env.generator, device=env.device) * (hi - lo) + lo
+    return env.draw(*shape) * (hi - lo) + lo
 
 
 def apply_startup(env) -> None:
