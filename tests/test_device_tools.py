@@ -189,3 +189,27 @@ def test_gpu_train_call_resumes_from_the_repository_and_shows_its_own_lines(tmp_
     assert "[train] call resumed" in printed[1] and "[train] call first" not in printed[1]
     log = (root / "results" / "gpu" / "r" / "train.log").read_text()
     assert log.splitlines() == ["[train] call first", "[train] call resumed"]
+
+
+def test_paired_ends_counts_discordant_worlds_and_refuses_device_draws():
+    """`benchmarks/paired_ends.py`: world-by-world agreement of two runs of the same starts, McNemar's exact p by
+    hand (0 against 5 discordant worlds: 2/32; 1 against 9: 2 * 11/1024), and a CUDA run without --host-draws
+    (other starts) refused."""
+    import paired_ends
+    import pytest
+
+    assert paired_ends.mcnemar_exact(0, 5) == 2 / 32
+    assert paired_ends.mcnemar_exact(9, 1) == 2 * 11 / 1024
+    assert paired_ends.mcnemar_exact(3, 3) == 1.0 and paired_ends.mcnemar_exact(0, 0) == 1.0
+    ends = lambda *e: [{"end": x, "step": 1} for x in e]  # noqa: E731
+    cpu = {"task": "t", "worlds": 4, "seed": 1, "device": "cpu (2 cores)",
+           "worlds_detail": ends("success", "success", "fall", "time_out")}
+    gpu = {"task": "t", "worlds": 4, "seed": 1, "device": "NVIDIA H100", "host_draws": True,
+           "worlds_detail": ends("success", "fall", "success", "fall")}
+    r = paired_ends.compare(cpu, gpu)
+    assert (r["both"], r["only_a"], r["only_b"], r["neither"]) == (1, 1, 1, 1)
+    assert (r["successes_a"], r["successes_b"], r["mcnemar_p"]) == (2, 2, 1.0)
+    with pytest.raises(SystemExit, match="host-draws"):
+        paired_ends.compare(cpu, {**gpu, "host_draws": False})
+    with pytest.raises(SystemExit, match="seed"):
+        paired_ends.compare(cpu, {**gpu, "seed": 2})
