@@ -602,13 +602,14 @@ def evaluate_skill(skill: str, task: str, episodes: int = 128, device: str = "cp
 
 def export_skill(skill: str, task: str, out_dir, backbone: str | None = None) -> dict:
     """Write TorchScript `policy.pt` and ONNX `policy.onnx` of the merged policy for `task`'s team size; returns
-    paths and the max |difference| of each export against the torch policy on random observations."""
+    paths and the max |difference| of each export against the torch policy on 64 random observations (a fixed
+    draw: with the global generator's, the ONNX difference ranged over 2e-6..2.7e-4 with what ran before)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     actor = load_policy(skill, task, backbone, "cpu")
     net = actor.merged_net()
     dim = actor.obs_dim
-    example = torch.randn(64, dim)
+    example = torch.randn(64, dim, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         ref = actor.mlp(example)
     scripted = torch.jit.script(net)
