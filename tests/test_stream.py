@@ -177,10 +177,12 @@ def test_kill_mid_stage_then_resume_gives_the_same_library(uninterrupted, tmp_pa
     out = tmp_path / "killed"
     p = run_cli(out, wait=False)
     deadline = time.time() + 600
-    target = out / "stages" / f"01-{TASKS[1]}" / "train"
-    while time.time() < deadline and not list(target.glob("model_*.pt")):
+    # killed once stage 01's training has begun (its config is written first): the stage's checkpoint, the marker
+    # until stop 47, comes about a second before the stage commits, and a fresh-clone CI once polled past that
+    target = out / "stages" / f"01-{TASKS[1]}" / "train" / "config.json"
+    while time.time() < deadline and not target.is_file():
         assert p.poll() is None, p.stderr.read()[-3000:]
-        time.sleep(0.5)
+        time.sleep(0.05)
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     state = json.loads((out / "state.json").read_text())
