@@ -193,6 +193,28 @@ def test_report_tables_and_figures(tmp_path):
     assert json.loads((tmp_path / "rep" / "report.json").read_text())["methods"]["finetune"]["bwt"]["mean"] == -0.5
 
 
+def test_report_shows_an_unfinished_runs_matrix_so_far(tmp_path):
+    """An unfinished run gets its rows of R and b (progress.md/.csv, and a section of report.md) with its own
+    task's entry in bold and the prefix metrics by hand: R[:, :2] = [[.8, .3], [.8, .9]], b = (.1, .2): Final SR
+    (.8 + .9)/2 = 85.0%, FWT .3 - .2 = +10.0%, BWT .8 - .8 = 0. A report of finished runs has no such file."""
+    d = tmp_path / "runs" / "conquer_s0"
+    d.mkdir(parents=True)
+    s = {"stream": "toy3", "method": "conquer", "seed": 0, "budget": 20, "card": "cpu", "task_ids": TASKS3,
+         "R": RUNS[("conquer", 0)][:2], "b": B3}
+    (d / "summary.json").write_text(json.dumps(StreamResult.from_dict(s).with_metrics().to_dict()))
+    res = write_report([d], tmp_path / "rep")
+    md = (tmp_path / "rep" / "progress.md").read_text()
+    assert "2 of 3 stages finished" in md
+    assert "| b (zero-shot) | 10.0 | 20.0 | 20.0 |" in md
+    assert "| 00 `t-flat` | **80.0** | 30.0 | 20.0 |" in md and "| 01 `t-rough` | 80.0 | **90.0** | 40.0 |" in md
+    assert "Final SR 85.0%, FWT +10.0%, BWT +0.0%." in md
+    assert md in (tmp_path / "rep" / "report.md").read_text() and res["files"]["progress.csv"]
+    rows = list(csv.reader(open(tmp_path / "rep" / "progress.csv")))
+    assert rows[0] == ["run", "row"] + TASKS3 and rows[2][1:] == ["00-t-flat", "80.0000", "30.0000", "20.0000"]
+    write_report(_write_runs(tmp_path / "done"), tmp_path / "rep2")
+    assert not (tmp_path / "rep2" / "progress.md").exists()
+
+
 def test_report_pairs_each_method_with_conquer_on_shared_seeds(tmp_path):
     """Conquer's Final SR minus the method's per shared seed, with a paired t-test checked by hand; fine-tune, which
     shares one seed only, gets no row; random's seed 2 (no Conquer run) is left out of its pairs."""

@@ -279,6 +279,26 @@ def paired_margins(groups: dict[str, list[tuple[Path, StreamResult]]]) -> dict[s
     return out
 
 
+def progress_tables(p: Path, r: StreamResult) -> tuple[str, list[list[str]]]:
+    """An unfinished continual run's task-performance matrix so far as Markdown (percent; the b row, then one row per
+    finished stage, its own task's entry in bold; the prefix metrics under it) and CSV rows (run, row, then R or b
+    per task, percent)."""
+    tasks = r.task_ids
+    md_rows = [["b (zero-shot)"] + [_pct(x) for x in r.b]]
+    csv_rows = [[str(p), "b"] + [_csv_num(x) for x in r.b]]
+    for i, row in enumerate(r.R):
+        md_rows.append([f"{i:02d} `{tasks[i]}`"] + [f"**{_pct(x)}**" if j == i else _pct(x) for j, x in enumerate(row)])
+        csv_rows.append([str(p), f"{i:02d}-{tasks[i]}"] + [_csv_num(x) for x in row])
+    md = (f"`{p}` ({_name(r.method)}, seed {r.seed}, budget {r.budget}): {len(r.R)} of {len(tasks)} stages "
+          "finished. Rows of R so far, percent (row i: every task after stage i; bold: the task stage i trained).\n\n"
+          + _md_table(["Row"] + [f"`{t}`" for t in tasks], md_rows))
+    if len(r.R) >= 2:
+        pre = prefix_metrics(r.R, r.b)
+        md += (f"\nOver its first {pre['tasks']} tasks (the {pre['tasks']}-task stream it began with): Final SR "
+               f"{_pct(pre['final_sr'])}%, FWT {100 * pre['fwt']:+.1f}%, BWT {100 * pre['bwt']:+.1f}%.\n")
+    return md, csv_rows
+
+
 def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     """Write the tables (Markdown + CSV) and figures (PNG) of the runs in ``run_dirs`` into ``out_dir``.
 
@@ -302,8 +322,8 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
                     notes.append(f"{p}: stored {k}={a:.6f} differs from {b:.6f} recomputed from R and b; "
                                  "the report uses the recomputed value")
             if not rr.finished:
-                note = (f"{p}: stream unfinished ({len(rr.R)} of {len(rr.task_ids)} stages); only its growth curve is "
-                        "reported")
+                note = (f"{p}: stream unfinished ({len(rr.R)} of {len(rr.task_ids)} stages); of it only its growth curve "
+                        "and its rows of R so far (progress.md) are reported")
                 if len(rr.R) >= 2 and rr.b is not None and rr.protocol != FINAL_ONLY:
                     pre = prefix_metrics(rr.R, rr.b)
                     note += (f"; over its first {pre['tasks']} tasks (the {pre['tasks']}-task stream it began with): "
@@ -417,6 +437,16 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     files["per_task_final_sr.md"] = str(out / "per_task_final_sr.md")
     files["per_task_final_sr.csv"] = str(out / "per_task_final_sr.csv")
 
+    # unfinished runs: R so far --------------------------------------------------------------------------
+    partial = [(p, r) for p, r in runs if not r.finished and r.R and r.b is not None and r.protocol != FINAL_ONLY]
+    progress_md = None
+    if partial:
+        tables = [progress_tables(p, r) for p, r in partial]
+        progress_md = "## Unfinished runs\n\n" + "\n".join(md for md, _ in tables)
+        (out / "progress.md").write_text(progress_md)
+        _write_csv(out / "progress.csv", ["run", "row"] + task_ids, [row for _, rows in tables for row in rows])
+        files["progress.md"], files["progress.csv"] = str(out / "progress.md"), str(out / "progress.csv")
+
     # figures --------------------------------------------------------------------------------------------
     _plot_growth(out / "growth_curves.png", groups, aggs, task_ids)
     files["growth_curves.png"] = str(out / "growth_curves.png")
@@ -450,7 +480,8 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
 
     # one page + json ------------------------------------------------------------------------------------
     page = [f"# Report: stream `{stream}`\n", main_md, *([paired_md] if paired else []),
-            "![Final SR](final_sr_bar.png)\n", per_md, "![Growth curves](growth_curves.png)\n"]
+            "![Final SR](final_sr_bar.png)\n", per_md, *([progress_md] if progress_md else []),
+            "![Growth curves](growth_curves.png)\n"]
     if "skill_map.png" in files:
         page.append("![Skill descriptors and queries](skill_map.png)\n")
     page.append("## Notes\n\n" + "\n".join(f"- {n}" for n in notes) + "\n")
