@@ -165,7 +165,7 @@ def _cmd_transfer(args) -> int:
 
     quiet_warp()
     log = (lambda m: print(m, file=sys.stderr)) if args.json else print  # with --json, stdout is the JSON only
-    result = leave_one_out(args.dir, top_k=args.top_k, log=log)
+    result = leave_one_out(args.dir, top_k=args.top_k, log=log, device=args.device, targets=args.targets)
     print(json.dumps(result, indent=1) if args.json else format_transfer(result))
     return 0
 
@@ -286,6 +286,11 @@ def build_parser() -> argparse.ArgumentParser:
                                          "semantically nearest other skills vs the rest")
     tf.add_argument("dir", help="stream output directory")
     tf.add_argument("--top-k", type=int, default=3)
+    tf.add_argument("--device", default=None,
+                    help="evaluate on this device instead of the run's (e.g. cpu for a GPU run), memoised apart in "
+                         "evals-DEVICE.json, the study in transfer-DEVICE.json")
+    tf.add_argument("--targets", nargs="+", default=None, metavar="TASK",
+                    help="only these target tasks (each evaluation is memoised as it ends: a study in parts)")
     tf.add_argument("--json", action="store_true")
     tf.set_defaults(func=_cmd_transfer)
 

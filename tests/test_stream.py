@@ -711,6 +711,31 @@ def test_leave_one_out_transfer(uninterrupted):
     assert (uninterrupted / "transfer.json").is_file()
 
 
+def test_transfer_on_another_device_keeps_its_own_memo(uninterrupted, tmp_path):
+    """`conquer transfer DIR --device cpu --targets T` on a GPU run (here a copy of the CPU run whose config says
+    cuda): the evaluations run on CPU into evals-cpu.json, the run's evals.json stays as it was, the study of the
+    one target goes to transfer-cpu.json and equals the CPU run's own study of that target."""
+    import shutil
+
+    from conquer_rl.continual.transfer import leave_one_out
+
+    run = tmp_path / "gpu-run"
+    shutil.copytree(uninterrupted, run)
+    state = json.loads((run / "state.json").read_text())
+    state["config"]["device"] = "cuda"
+    (run / "state.json").write_text(json.dumps(state))
+    memo = (run / "evals.json").read_text()
+    (run / "transfer.json").unlink(missing_ok=True)  # another test's study of the shared run
+    with pytest.raises(ValueError, match="not trained tasks"):
+        leave_one_out(run, top_k=1, device="cpu", targets=["1d-cube-rough"])
+    r = leave_one_out(run, top_k=1, device="cpu", targets=[TASKS[1]])
+    assert (run / "evals.json").read_text() == memo and len(json.loads((run / "evals-cpu.json").read_text())) == 1
+    assert r["device"] == "cpu" and [t["task"] for t in r["targets"]] == [TASKS[1]]
+    assert json.loads((run / "transfer-cpu.json").read_text()) == r and not (run / "transfer.json").exists()
+    on_cpu = leave_one_out(uninterrupted, top_k=1)
+    assert r["targets"][0] == on_cpu["targets"][1]
+
+
 def test_transfer_json_is_all_that_reaches_stdout(uninterrupted, tmp_path, capsys):
     """`conquer transfer DIR --json`: the evaluations' progress lines go to stderr, stdout parses as the study (the
     seed-5 study's JSON had them mixed in); the memo is dropped so that the pairs are simulated and logged."""

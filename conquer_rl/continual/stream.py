@@ -526,6 +526,19 @@ class Stream:
         self._evals[key] = {"sr": r["sr"], "mean_return": r["mean_return"], "skill": self._rel(skill), "task": task}
         write_json(self._evals_path, self._evals)
 
+    def evaluate_on(self, device: str) -> None:
+        """Evaluate on `device` from now on, with a memo of its own (`evals-<device>.json`; the run's evals.json is
+        left as it is): an evaluation's memo key does not name the device, and on a GPU the SR of one skill and seed
+        differs from the CPU's (other draws of the episodes, other physics rounding). For studies that read a
+        finished run on another machine (`conquer transfer --device`); the run's own stages never do this."""
+        if device == self.cfg.device:
+            return
+        self.close()
+        self.cfg = dataclasses.replace(self.cfg, device=device, eval_workers=1)
+        self._evals_path = self.out / f"evals-{device.replace(':', '')}.json"
+        self._evals = json.loads(self._evals_path.read_text()) if self._evals_path.is_file() else {}
+        self._eval_envs = EvalEnvs(device)
+
     def _open_pool(self):
         from .eval_pool import EvalPool
 
