@@ -27,7 +27,8 @@ def main():
     ap.add_argument("--skill", required=True)
     ap.add_argument("--backbone", default=None, help="default: backbone.safetensors beside the skill")
     ap.add_argument("--seed", type=int, default=10_000, help="env seed (the stream's evaluation seed)")
-    ap.add_argument("--device", default="cpu", help="cpu or cuda (one seed draws other episodes on each: torch's CPU and CUDA generators differ)")
+    ap.add_argument("--device", default="cpu",
+                    help="cpu or cuda (one seed draws other episodes on each: torch's CPU and CUDA generators differ)")
     ap.add_argument("--host-draws", action="store_true",
                     help="draw the episodes on the CPU generator, so cuda runs the CPU's episodes of --seed")
     ap.add_argument("--json", default=None)

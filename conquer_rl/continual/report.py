@@ -322,8 +322,8 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
                     notes.append(f"{p}: stored {k}={a:.6f} differs from {b:.6f} recomputed from R and b; "
                                  "the report uses the recomputed value")
             if not rr.finished:
-                note = (f"{p}: stream unfinished ({len(rr.R)} of {len(rr.task_ids)} stages); of it only its growth curve "
-                        "and its rows of R so far (progress.md) are reported")
+                note = (f"{p}: stream unfinished ({len(rr.R)} of {len(rr.task_ids)} stages); of it only its growth "
+                        "curve and its rows of R so far (progress.md) are reported")
                 if len(rr.R) >= 2 and rr.b is not None and rr.protocol != FINAL_ONLY:
                     pre = prefix_metrics(rr.R, rr.b)
                     note += (f"; over its first {pre['tasks']} tasks (the {pre['tasks']}-task stream it began with): "
