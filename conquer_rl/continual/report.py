@@ -279,6 +279,16 @@ def paired_margins(groups: dict[str, list[tuple[Path, StreamResult]]]) -> dict[s
     return out
 
 
+def _prefix_sentence(r: StreamResult) -> str | None:
+    """'over its first k tasks (...): Final SR, FWT, BWT' of an unfinished continual run with k >= 2 finished stages
+    (`prefix_metrics`), else None."""
+    if len(r.R) < 2 or r.b is None or r.protocol == FINAL_ONLY:
+        return None
+    pre = prefix_metrics(r.R, r.b)
+    return (f"over its first {pre['tasks']} tasks (the {pre['tasks']}-task stream it began with): Final SR "
+            f"{_pct(pre['final_sr'])}%, FWT {100 * pre['fwt']:+.1f}%, BWT {100 * pre['bwt']:+.1f}%")
+
+
 def progress_tables(p: Path, r: StreamResult) -> tuple[str, list[list[str]]]:
     """An unfinished continual run's task-performance matrix so far as Markdown (percent; the b row, then one row per
     finished stage, its own task's entry in bold; the prefix metrics under it) and CSV rows (run, row, then R or b
@@ -292,10 +302,9 @@ def progress_tables(p: Path, r: StreamResult) -> tuple[str, list[list[str]]]:
     md = (f"`{p}` ({_name(r.method)}, seed {r.seed}, budget {r.budget}): {len(r.R)} of {len(tasks)} stages "
           "finished. Rows of R so far, percent (row i: every task after stage i; bold: the task stage i trained).\n\n"
           + _md_table(["Row"] + [f"`{t}`" for t in tasks], md_rows))
-    if len(r.R) >= 2:
-        pre = prefix_metrics(r.R, r.b)
-        md += (f"\nOver its first {pre['tasks']} tasks (the {pre['tasks']}-task stream it began with): Final SR "
-               f"{_pct(pre['final_sr'])}%, FWT {100 * pre['fwt']:+.1f}%, BWT {100 * pre['bwt']:+.1f}%.\n")
+    prefix = _prefix_sentence(r)
+    if prefix:
+        md += f"\n{prefix[0].upper()}{prefix[1:]}.\n"
     return md, csv_rows
 
 
@@ -324,12 +333,8 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
             if not rr.finished:
                 note = (f"{p}: stream unfinished ({len(rr.R)} of {len(rr.task_ids)} stages); of it only its growth "
                         "curve and its rows of R so far (progress.md) are reported")
-                if len(rr.R) >= 2 and rr.b is not None and rr.protocol != FINAL_ONLY:
-                    pre = prefix_metrics(rr.R, rr.b)
-                    note += (f"; over its first {pre['tasks']} tasks (the {pre['tasks']}-task stream it began with): "
-                             f"Final SR {100 * pre['final_sr']:.1f}%, FWT {100 * pre['fwt']:+.1f}%, BWT "
-                             f"{100 * pre['bwt']:+.1f}%")
-                notes.append(note)
+                prefix = _prefix_sentence(rr)
+                notes.append(note + (f"; {prefix}" if prefix else ""))
             runs.append((p, rr))
     task_ids = runs[0][1].task_ids
     for p, r in runs[1:]:

@@ -73,6 +73,11 @@ def resolve_stream(stream: str) -> tuple[str, ...]:
                      "ids, or a file with one task id per line")
 
 
+def device_tag(device: str) -> str:
+    """A device as a file name's part ('cuda:1' -> 'cuda1'): `evals-<tag>.json`, `transfer-<tag>.json`."""
+    return device.replace(":", "")
+
+
 def stream_eta(wall_s: float, done: int, remaining: int) -> float:
     """Seconds left (s) before any task stage has finished: the mean wall time of the finished stages, over every
     call of the stream (`wall_s` of state.json), times the stages left."""
@@ -535,7 +540,7 @@ class Stream:
             return
         self.close()
         self.cfg = dataclasses.replace(self.cfg, device=device, eval_workers=1)
-        self._evals_path = self.out / f"evals-{device.replace(':', '')}.json"
+        self._evals_path = self.out / f"evals-{device_tag(device)}.json"
         self._evals = json.loads(self._evals_path.read_text()) if self._evals_path.is_file() else {}
         self._eval_envs = EvalEnvs(device)
 

@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 from ..train import write_json
-from .stream import Stream
+from .stream import Stream, device_tag
 
 
 def leave_one_out(stream_dir, top_k: int = 3, log=print, device: str | None = None,
@@ -21,7 +21,7 @@ def leave_one_out(stream_dir, top_k: int = 3, log=print, device: str | None = No
     name = "transfer.json"
     if device and device != stream.cfg.device:
         stream.evaluate_on(device)
-        name = f"transfer-{device.replace(':', '')}.json"
+        name = f"transfer-{device_tag(device)}.json"
     st = stream.state
     own = st.get("entry_of_task", {})
     unknown = sorted(set(targets or ()) - set(own))
