@@ -1,8 +1,9 @@
 """World-by-world comparison of two `fall_causes.py` runs from the same starts (the same task, world count and
 seed, drawn on the CPU generator: a CPU run, or a CUDA run with `--host-draws`): how often each succeeded where the
-other did not, and McNemar's exact two-sided p-value on those discordant worlds (binomial, p = 1/2).
+other did not, and McNemar's exact two-sided p-value on those discordant worlds (binomial, p = 1/2). Given several
+pairs, also the pooled counts over all their worlds (one test over every discordant world of the pairs).
 
-    python benchmarks/paired_ends.py A.json B.json [--json OUT.json]
+    python benchmarks/paired_ends.py A.json B.json [A2.json B2.json ...] [--json OUT.json]
 """
 
 import argparse
@@ -36,18 +37,32 @@ def compare(a: dict, b: dict) -> dict:
             "neither": len(sa) - both - only_a - only_b, "mcnemar_p": mcnemar_exact(only_a, only_b)}
 
 
+def pool(results: list[dict]) -> dict:
+    """The sums of several comparisons' counts, with McNemar's exact p over all their discordant worlds."""
+    keys = ("worlds", "successes_a", "successes_b", "both", "only_a", "only_b", "neither")
+    total = {k: sum(r[k] for r in results) for k in keys}
+    return {"task": "+".join(r["task"] for r in results), "a": results[0]["a"], "b": results[0]["b"], **total,
+            "mcnemar_p": mcnemar_exact(total["only_a"], total["only_b"])}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("a")
-    ap.add_argument("b")
-    ap.add_argument("--json", default=None)
+    ap.add_argument("runs", nargs="+", help="pairs of fall_causes.py JSON files: A B [A2 B2 ...]")
+    ap.add_argument("--json", default=None, help="write the comparisons (and the pooled one) here")
     args = ap.parse_args()
-    with open(args.a) as fa, open(args.b) as fb:
-        result = compare(json.load(fa), json.load(fb))
-    print(json.dumps(result))
+    if len(args.runs) % 2:
+        raise SystemExit("give the runs in pairs: A B [A2 B2 ...]")
+    results = []
+    for path_a, path_b in zip(args.runs[::2], args.runs[1::2]):
+        with open(path_a) as fa, open(path_b) as fb:
+            results.append(compare(json.load(fa), json.load(fb)))
+        print(json.dumps(results[-1]))
+    pooled = pool(results) if len(results) > 1 else None
+    if pooled:
+        print(json.dumps({"pooled": pooled}))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+            json.dump({"pairs": results, "pooled": pooled} if pooled else results[0], f, indent=1)
 
 
 if __name__ == "__main__":

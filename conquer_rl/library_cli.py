@@ -3,7 +3,7 @@
     conquer library [--library DIR] list [--json]
     conquer library [--library DIR] show ID [--json]
     conquer library [--library DIR] retrieve "TEXT" [--facts] [--json]
-    conquer library [--library DIR] backtest [--queries FILE] [--scripted | --stream DIR [--evaluate]] [--json]
+    conquer library [--library DIR] backtest [--queries FILE] [--scripted | --stream DIR [--device D] [--evaluate]] [--json]
     conquer library [--library DIR] build-scripted [--tasks ID ...]
     conquer library calibrate [--repeats N] [--json]
 
@@ -49,6 +49,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--evaluate", action="store_true",
                    help="with --stream: simulate the misses' SR pairs the stream never ran (its episodes and seed; "
                         "added to its evals.json) instead of leaving them empty")
+    s.add_argument("--device", default=None,
+                   help="with --stream: the misses' SRs measured on this device instead of the run's (e.g. cpu for a "
+                        "GPU run), from evals-DEVICE.json, the memo `conquer transfer --device` fills; with "
+                        "--evaluate the pairs it lacks are simulated there")
     s.add_argument("--json", action="store_true", help="print hits, total and the misses as JSON")
     s = sub.add_parser("build-scripted", help="create --library from FactsDescriber texts of scripted rollouts")
     s.add_argument("--tasks", nargs="*", default=None, help="task ids (default: the 14 canonical tasks)")
@@ -143,8 +147,9 @@ def _cmd_backtest(args) -> int:
     from .backtest import PROJECT_QUERIES, build_scripted_library, run_backtest
 
     queries = args.queries or str(PROJECT_QUERIES)
-    if args.evaluate and not args.stream:
-        raise SystemExit("--evaluate needs --stream DIR (the evaluations use the stream's backbone, episodes and seed)")
+    if (args.evaluate or args.device) and not args.stream:
+        raise SystemExit("--evaluate and --device need --stream DIR (the evaluations use the stream's backbone, "
+                         "episodes and seed)")
     if args.scripted:
         emb = _embedder_for(None)
         with tempfile.TemporaryDirectory(prefix="conquer-scripted-lib-") as d:
@@ -158,6 +163,8 @@ def _cmd_backtest(args) -> int:
 
         quiet_warp()  # --evaluate simulates: Warp's banner and load lines would break the JSON on stdout
         stream = Stream.open(args.stream, log=lambda m: print(m, file=sys.stderr))  # stdout may be the JSON
+        if args.device:
+            stream.evaluate_on(args.device)
         if args.evaluate and stream.cfg.device.startswith("cuda"):
             import torch
 

@@ -194,7 +194,7 @@ def test_gpu_train_call_resumes_from_the_repository_and_shows_its_own_lines(tmp_
 def test_paired_ends_counts_discordant_worlds_and_refuses_device_draws():
     """`benchmarks/paired_ends.py`: world-by-world agreement of two runs of the same starts, McNemar's exact p by
     hand (0 against 5 discordant worlds: 2/32; 1 against 9: 2 * 11/1024), and a CUDA run without --host-draws
-    (other starts) refused."""
+    (other starts) refused; several pairs pooled by summing their counts."""
     import paired_ends
     import pytest
 
@@ -213,3 +213,6 @@ def test_paired_ends_counts_discordant_worlds_and_refuses_device_draws():
         paired_ends.compare(cpu, {**gpu, "host_draws": False})
     with pytest.raises(SystemExit, match="seed"):
         paired_ends.compare(cpu, {**gpu, "seed": 2})
+    pooled = paired_ends.pool([r, {**r, "task": "u", "only_a": 8, "both": 0, "successes_a": 9}])
+    assert (pooled["task"], pooled["worlds"], pooled["only_a"], pooled["only_b"]) == ("t+u", 8, 9, 2)
+    assert pooled["successes_a"] == 11 and pooled["mcnemar_p"] == paired_ends.mcnemar_exact(9, 2)

@@ -810,6 +810,43 @@ def test_backtest_evaluate_fills_the_pairs_the_stream_never_ran(uninterrupted, t
     assert after["sr_own"] == s.measured_sr(TASKS[0], TASKS[0]) == s.state["R_task"][0][0]
 
 
+def test_backtest_device_reads_that_devices_memo(uninterrupted, tmp_path, capsys):
+    """`--device cpu` on a GPU run (a copy of the CPU run whose config says cuda): a miss's two SRs come from
+    evals-cpu.json, the memo `conquer transfer --device cpu` fills, not from the run's evals.json; without it, from
+    evals.json; a pair neither memo holds stays empty."""
+    import shutil
+
+    from conquer_rl.cli import main as cli
+
+    run = tmp_path / "gpu-run"
+    shutil.copytree(uninterrupted, run)
+    state = json.loads((run / "state.json").read_text())
+    state["config"]["device"] = "cuda"
+    (run / "state.json").write_text(json.dumps(state))
+    s = Stream.open(run)
+    entry = s.library.get(s.state["entry_of_task"][TASKS[1]])
+    routed = s._eval_key(str(s.routing_file(entry)), TASKS[0])
+    own = s._eval_key(s.skill_of(TASKS[0]), TASKS[0])
+    gpu = json.loads((run / "evals.json").read_text())
+    assert own in gpu
+    (run / "evals-cpu.json").write_text(json.dumps({routed: {"sr": 0.125, "mean_return": 0.0, "task": TASKS[0]},
+                                                    own: {"sr": 0.875, "mean_return": 0.0, "task": TASKS[0]}}))
+    q = tmp_path / "queries.tsv"
+    q.write_text(f"{TASKS[0]}\ttwo robots push a long cuboid together on flat ground\n")
+    args = ["library", "backtest", "--stream", str(run), "--queries", str(q), "--json"]
+    assert cli([*args, "--device", "cpu"]) == 0
+    on_cpu = json.loads(capsys.readouterr().out)["misses"]
+    assert [m["retrieved_task"] for m in on_cpu] == [TASKS[1]]
+    assert (on_cpu[0]["sr_retrieved_on_target"], on_cpu[0]["sr_own"]) == (0.125, 0.875)
+    assert cli(args) == 0
+    assert json.loads(capsys.readouterr().out)["misses"][0]["sr_own"] == gpu[own]["sr"]
+    (run / "evals-cpu.json").write_text(json.dumps({own: {"sr": 0.875, "mean_return": 0.0, "task": TASKS[0]}}))
+    assert cli([*args, "--device", "cpu"]) == 0
+    assert json.loads(capsys.readouterr().out)["misses"][0]["sr_retrieved_on_target"] is None
+    with pytest.raises(SystemExit, match="need --stream"):
+        cli(["library", "backtest", "--device", "cpu"])
+
+
 def test_go2_stream_runs_the_gpu_streams_path_on_cpu(tmp_path, monkeypatch):
     """The canonical stream's code path with the `go2` embodiment, as the GPU stream runs it, in miniature: a base
     stage over a 1- and a 2-robot task, then a flat single-robot and a rough team stage, each with its evaluation
