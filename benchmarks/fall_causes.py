@@ -2,6 +2,9 @@
 and, for a fall, which part of the `robot_falling` rule fired on that step (base contact, thigh contact, tilt
 beyond 60 degrees), with the step, the base's height above the terrain and its nose-down pitch then; and the
 nose-down pitch's quantiles over every control step of the first episodes (a gait's posture against a stumble).
+`--nudge RAD` adds +-RAD to every joint target of the first control step only (a fixed sign pattern): how often a
+world's end changes under a perturbation far below any physical effect measures how chaotic the episodes are, the
+yardstick for a CPU/GPU comparison of the same starts (benchmarks/paired_ends.py).
 
     python benchmarks/fall_causes.py --task 1d-cube-rough --worlds 32 \
         --skill results/gpu/canonical14-conquer-s0/stages/01-1d-cube-rough/train/skill.safetensors \
@@ -31,6 +34,8 @@ def main():
                     help="cpu or cuda (one seed draws other episodes on each: torch's CPU and CUDA generators differ)")
     ap.add_argument("--host-draws", action="store_true",
                     help="draw the episodes on the CPU generator, so cuda runs the CPU's episodes of --seed")
+    ap.add_argument("--nudge", type=float, default=0.0, metavar="RAD",
+                    help="add +-RAD (fixed signs) to every joint target of the first control step")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     quiet_warp()
@@ -47,6 +52,9 @@ def main():
     for step in range(1, env.max_episode_steps + 1):
         with torch.no_grad():
             actions = policy(obs["policy"].reshape(E * n, -1)).reshape(E, n, -1)
+        if step == 1 and a.nudge:
+            signs = torch.randn(actions.shape, generator=torch.Generator().manual_seed(0)).sign()
+            actions = actions + a.nudge * signs.to(actions.device)
         env._actuate(actions)  # step() in its parts, to read the rule's inputs of this step
         tf = env.sim.terrain_forces().norm(dim=-1)  # (E, n, bodies) N
         st = env._gather()
@@ -75,7 +83,7 @@ def main():
             break
     falls = [e for e in first_end if e and e["end"] == "fall"]
     summary = {
-        "task": a.task, "skill": a.skill, "worlds": E, "seed": a.seed, "host_draws": a.host_draws,
+        "task": a.task, "skill": a.skill, "worlds": E, "seed": a.seed, "host_draws": a.host_draws, "nudge_rad": a.nudge,
         "device": card_name(a.device),
         "wall_s": round(time.perf_counter() - t0, 1),
         "ends": {k: sum(1 for e in first_end if e and e["end"] == k) for k in ("success", "fall", "time_out")},
