@@ -132,22 +132,26 @@ def test_eta_before_a_task_stage_is_the_mean_stage_time_over_every_call():
     assert stream_eta(40.0, 0, 3) == 120.0  # before any stage finished: the elapsed time per stage
 
 
-def test_eta_by_task_scales_with_team_size_and_terrain():
-    """Finished stages' s per iteration: 1-robot flat 0.5, 2-robot flat 0.8, 1-robot rough 0.75. Hand-computed
-    guesses: a matching stage's mean; a line through (1, 0.5) and (2, 0.8) gives 1.1 s for 3 robots on flat; one
-    robot count on rough scales in proportion (2 robots: 1.5 s); no stage on the terrain: the mean per robot."""
-    finished = [(1, "flat", 0.5), (2, "flat", 0.8), (1, "rough", 0.75)]
-    assert iteration_seconds_guess(finished, 2, "flat") == pytest.approx(0.8)
-    assert iteration_seconds_guess(finished, 3, "flat") == pytest.approx(1.1)
-    assert iteration_seconds_guess(finished, 2, "rough") == pytest.approx(1.5)
-    assert iteration_seconds_guess(finished, 2, "stairs") == pytest.approx(2 * (0.5 + 0.4 + 0.75) / 3)
-    # 500 iterations of a 3-robot flat and a 2-robot rough stage, 60 s of evaluations each
-    assert stream_eta_by_task(finished, [(3, "flat"), (2, "rough")], 500, 60.0) == pytest.approx(550 + 750 + 120)
+def test_eta_by_task_scales_with_the_robots_simulated_and_terrain():
+    """Finished stages' (agents = worlds x robots, terrain, s per iteration) at the paper's world counts: 1-robot
+    flat (4096 agents) 0.5, 2-robot flat (8192) 0.8, 1-robot rough (4096) 0.75. Hand-computed guesses: a matching
+    stage's mean; a line through (4096, 0.5) and (8192, 0.8) gives 0.65 s for 3 robots in 2048 worlds (6144 agents)
+    on flat, less than the 2-robot stages, as on the GPU at stop 48; one agent count on rough scales in proportion
+    (8192 agents: 1.5 s); no stage on the terrain: the mean per agent."""
+    finished = [(4096, "flat", 0.5), (8192, "flat", 0.8), (4096, "rough", 0.75)]
+    assert iteration_seconds_guess(finished, 8192, "flat") == pytest.approx(0.8)
+    assert iteration_seconds_guess(finished, 6144, "flat") == pytest.approx(0.65)
+    assert iteration_seconds_guess(finished, 8192, "rough") == pytest.approx(1.5)
+    assert iteration_seconds_guess(finished, 8192, "stairs") == pytest.approx(2 * (0.5 + 0.4 + 0.75) / 3)
+    # 500 iterations of a 3-robot flat stage (2048 worlds) and a 2-robot rough one (4096), 60 s of evaluations each
+    assert stream_eta_by_task(finished, [(6144, "flat"), (8192, "rough")], 500, 60.0) == \
+        pytest.approx(325 + 750 + 120)
 
 
 def test_stream_eta_reads_the_finished_stages_training_time(uninterrupted):
     """With the last stage taken out of `done`, the run's ETA is that stage's guess from the first stage's
-    `train/summary.json` (1 robot on flat, so 2 robots on flat scale in proportion) plus the mean evaluation time."""
+    `train/summary.json` (1 robot on flat in 8 worlds, so 2 robots in 8 worlds scale in proportion to the robots)
+    plus the mean evaluation time."""
     stream = Stream.open(uninterrupted, log=lambda m: None)
     stages = ["base"] + [f"{i:02d}-{t}" for i, t in enumerate(TASKS)]
     stream.state["done"] = stages[:2]

@@ -84,29 +84,31 @@ def stream_eta(wall_s: float, done: int, remaining: int) -> float:
     return remaining * wall_s / max(1, done)
 
 
-def iteration_seconds_guess(finished: list[tuple[int, str, float]], num_robots: int, terrain: str) -> float:
-    """Guessed training seconds per iteration (s) of a task with `num_robots` robots on `terrain`, from the finished
-    task stages' (robots, terrain, s per iteration): their mean where robots and terrain match; else, on the same
-    terrain, a least-squares line in the robot count (proportional to it while one count is known); else the mean
-    over all finished stages per robot, times the robots.
-    Why: on the GPU a 2-robot rough stage cost 1.7x a 1-robot one per iteration (stop 46), so the mean over
-    finished stages underestimated the 2- and 3-robot remainder."""
-    same = [s for n, t, s in finished if (n, t) == (num_robots, terrain)]
+def iteration_seconds_guess(finished: list[tuple[int, str, float]], agents: int, terrain: str) -> float:
+    """Guessed training seconds per iteration (s) of a task stage with `agents` robots in all (worlds x robots per
+    world) on `terrain`, from the finished task stages' (agents, terrain, s per iteration): their mean where agents
+    and terrain match; else, on the same terrain, a least-squares line in the agent count (proportional to it while
+    one count is known); else the mean over all finished stages per agent, times the agents.
+    Why agents: on the GPU a 2-robot rough stage cost 1.7x a 1-robot one per iteration (stop 46), and the 3-robot
+    stages, at 2048 worlds instead of 4096, ran at 0.64 s against 0.69-0.83 s for the 2-robot flat ones (stop 48):
+    the time follows the robots simulated, not the team size."""
+    same = [s for n, t, s in finished if (n, t) == (agents, terrain)]
     if same:
         return float(np.mean(same))
     on_terrain = [(n, s) for n, t, s in finished if t == terrain]
     if len({n for n, _ in on_terrain}) >= 2:
         slope, intercept = np.polyfit([n for n, _ in on_terrain], [s for _, s in on_terrain], 1)
-        return float(max(intercept + slope * num_robots, min(s for _, s in on_terrain)))
+        return float(max(intercept + slope * agents, min(s for _, s in on_terrain)))
     pool = on_terrain or [(n, s) for n, _, s in finished]
-    return float(np.mean([s / n for n, s in pool]) * num_robots)
+    return float(np.mean([s / n for n, s in pool]) * agents)
 
 
 def stream_eta_by_task(finished: list[tuple[int, str, float]], remaining: list[tuple[int, str]], iterations: int,
                        evaluation_s: float) -> float:
-    """Seconds left (s): each remaining task stage's guessed training time (`iteration_seconds_guess` times
-    `iterations`) plus `evaluation_s`, the mean seconds a finished stage spent after training (its own evaluation,
-    library update and row of R). Environment builds and compiles of later calls are not counted."""
+    """Seconds left (s): each remaining task stage's (agents, terrain) guessed training time
+    (`iteration_seconds_guess` times `iterations`) plus `evaluation_s`, the mean seconds a finished stage spent after
+    training (its own evaluation, library update and row of R). Environment builds and compiles of later calls are
+    not counted."""
     return sum(iterations * iteration_seconds_guess(finished, n, t) + evaluation_s for n, t in remaining)
 
 
@@ -437,12 +439,14 @@ class Stream:
                 continue
             train = json.loads(summary.read_text())
             spec = get_task(stage.split("-", 1)[1])
-            finished.append((spec.num_robots, spec.terrain.kind, train["train_s"] / train["iterations"]))
+            agents = train["num_worlds"] * spec.num_robots
+            finished.append((agents, spec.terrain.kind, train["train_s"] / train["iterations"]))
         left = [s for s in stages if s not in self.state["done"]]
         if not finished or any(s in ("base", "joint") for s in left):
             return stream_eta(self.state["wall_s"], len(self.state["done"]), len(left))
         specs = [get_task(s.split("-", 1)[1]) for s in left]
-        return stream_eta_by_task(finished, [(p.num_robots, p.terrain.kind) for p in specs], self.cfg.budget,
+        remaining = [((self.cfg.num_envs or p.default_num_envs) * p.num_robots, p.terrain.kind) for p in specs]
+        return stream_eta_by_task(finished, remaining, self.cfg.budget,
                                   float(np.mean(self.state.get("evaluation_seconds") or [0.0])))
 
     def _train_cfg(self, tasks, mode, iterations, backbone=None, init=None, init_std=None) -> TrainConfig:
