@@ -715,19 +715,24 @@ def test_leave_one_out_transfer(uninterrupted):
     assert (uninterrupted / "transfer.json").is_file()
 
 
+def copy_as_gpu_run(run_dir: Path, dest: Path) -> Path:
+    """A copy of the CPU stream run `run_dir` whose config says cuda: a GPU run as another machine reads it."""
+    import shutil
+
+    shutil.copytree(run_dir, dest)
+    state = json.loads((dest / "state.json").read_text())
+    state["config"]["device"] = "cuda"
+    (dest / "state.json").write_text(json.dumps(state))
+    return dest
+
+
 def test_transfer_on_another_device_keeps_its_own_memo(uninterrupted, tmp_path):
     """`conquer transfer DIR --device cpu --targets T` on a GPU run (here a copy of the CPU run whose config says
     cuda): the evaluations run on CPU into evals-cpu.json, the run's evals.json stays as it was, the study of the
     one target goes to transfer-cpu.json and equals the CPU run's own study of that target."""
-    import shutil
-
     from conquer_rl.continual.transfer import leave_one_out
 
-    run = tmp_path / "gpu-run"
-    shutil.copytree(uninterrupted, run)
-    state = json.loads((run / "state.json").read_text())
-    state["config"]["device"] = "cuda"
-    (run / "state.json").write_text(json.dumps(state))
+    run = copy_as_gpu_run(uninterrupted, tmp_path / "gpu-run")
     memo = (run / "evals.json").read_text()
     (run / "transfer.json").unlink(missing_ok=True)  # another test's study of the shared run
     with pytest.raises(ValueError, match="not trained tasks"):
@@ -818,15 +823,9 @@ def test_backtest_device_reads_that_devices_memo(uninterrupted, tmp_path, capsys
     """`--device cpu` on a GPU run (a copy of the CPU run whose config says cuda): a miss's two SRs come from
     evals-cpu.json, the memo `conquer transfer --device cpu` fills, not from the run's evals.json; without it, from
     evals.json; a pair neither memo holds stays empty."""
-    import shutil
-
     from conquer_rl.cli import main as cli
 
-    run = tmp_path / "gpu-run"
-    shutil.copytree(uninterrupted, run)
-    state = json.loads((run / "state.json").read_text())
-    state["config"]["device"] = "cuda"
-    (run / "state.json").write_text(json.dumps(state))
+    run = copy_as_gpu_run(uninterrupted, tmp_path / "gpu-run")
     s = Stream.open(run)
     entry = s.library.get(s.state["entry_of_task"][TASKS[1]])
     routed = s._eval_key(str(s.routing_file(entry)), TASKS[0])
