@@ -320,17 +320,21 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
     assert s.state["b"] == json.loads((GPU_STREAM / "state.json").read_text())["b"]
 
 
-def test_the_restarted_gpu_stream_resumes_with_its_documented_command(tmp_path):
-    """The README's command for `canonical14-conquer-std03-s0` (the stream the device calls continue) opens its
-    committed state as it is: a changed default would refuse the next call as 'another config'."""
+@pytest.mark.parametrize("name, method, done", [("canonical14-conquer-std03-s0", "conquer", 15),
+                                                ("canonical14-finetune-std03-s0", "finetune", 1)])
+def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_path, name, method, done):
+    """The README's command for each GPU stream the device calls continue (`conquer`, finished: base and 14 stages;
+    its `finetune` baseline, begun: base) opens its committed state as it is: a changed default would refuse the
+    next call as 'another config'."""
     from conquer_rl.cli import build_parser, stream_config
 
-    committed = GPU_STREAM.parent / "canonical14-conquer-std03-s0" / "state.json"
+    committed = GPU_STREAM.parent / name / "state.json"
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "state.json").write_bytes(committed.read_bytes())
-    args = build_parser().parse_args(readme_stream_args("canonical14-conquer-std03-s0").split())
+    args = build_parser().parse_args(readme_stream_args(name).split())
+    assert args.method == method
     s = Stream(stream_config(args), tmp_path / "run", log=lambda *_: None)
-    assert s.state == json.loads(committed.read_text()) and len(s.state["done"]) >= 6  # base and stages 00-04
+    assert s.state == json.loads(committed.read_text()) and len(s.state["done"]) >= done
 
 
 def test_stage_init_std_starts_every_task_stage_from_that_std(tmp_path):
