@@ -20,7 +20,9 @@ set -euo pipefail
 # the staged packages (benchmarks/device_unpack.py writes env.sh; a call without them fails on `No module named rsl_rl`)
 [ -f /tmp/gw/env.sh ] && source /tmp/gw/env.sh
 NAME=$1; shift
-python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || python3 -m pip install -q --no-deps -e .
+# (under a lock: two streams may share one GPU, each started by this script at the same time)
+$(command -v flock >/dev/null && echo flock /tmp/conquer-pip.lock) sh -c 'python3 -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 \
+  || python3 -m pip install -q --no-deps -e .'
 RUN="${RUNS:-$OUT}/$NAME"
 LIMIT=${LIMIT:-480}
 if [ -d "$RUN" ] && [ -n "${RUNS:-}" ]; then echo "continuing $RUN (kept on this machine by an earlier call)"
