@@ -6,6 +6,9 @@ archives it (`gpu_stream.sh`; every tracked file rides along with each later dev
 - `stages/routing/` (the stream regenerates those files byte for byte);
 - the unfinished stage's library backup (`library.before-<stage>`) while it equals the library, i.e. before the stage
   wrote its entry (it trains first): the resumed stage takes the same backup again (about 0.5 MB per library entry);
+  likewise the marker backup of a stream with no library (`finetune`, `ewc`), and `ewc`'s copy of its consolidated
+  Fisher (`ewc.before-<stage>.safetensors`, 1 MB on the Go2) while it equals `ewc.safetensors`, i.e. before the stage
+  folded its own Fisher in;
 - a finished stage's TensorBoard event files packed into one `tfevents.tar.xz` beside them (about 1/5.5 of their
   size; `tar xJf tfevents.tar.xz` in that directory before pointing TensorBoard at it).
 
@@ -65,8 +68,14 @@ def compact(run: Path) -> None:
             p.unlink()
     shutil.rmtree(run / "stages" / "routing", ignore_errors=True)
     for backup in run.glob("library.before-*"):
-        if (run / "library").is_dir() and same_tree(backup, run / "library"):
+        lib = run / "library"
+        unchanged = same_tree(backup, lib) if lib.is_dir() else [p.name for p in backup.iterdir()] == ["NO_LIBRARY"]
+        if unchanged:
             shutil.rmtree(backup)
+    ewc = run / "ewc.safetensors"
+    for backup in run.glob("ewc.before-*.safetensors"):
+        if ewc.is_file() and filecmp.cmp(backup, ewc, shallow=False):
+            backup.unlink()
     for d in {p.parent for p in run.rglob(EVENTS)}:
         if stage_of(run, d) in done:
             pack_events(d)

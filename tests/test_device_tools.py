@@ -216,3 +216,35 @@ def test_paired_ends_counts_discordant_worlds_and_refuses_device_draws():
     pooled = paired_ends.pool([r, {**r, "task": "u", "only_a": 8, "both": 0, "successes_a": 9}])
     assert (pooled["task"], pooled["worlds"], pooled["only_a"], pooled["only_b"]) == ("t+u", 8, 9, 2)
     assert pooled["successes_a"] == 11 and pooled["mcnemar_p"] == paired_ends.mcnemar_exact(9, 2)
+
+
+def test_compact_stream_drops_the_backups_a_resumed_baseline_stage_takes_again(tmp_path):
+    """`benchmarks/compact_stream.py` on an unfinished `ewc` stage: the backup of its consolidated Fisher goes while it
+    equals `ewc.safetensors` (the stage has not folded its own Fisher in), and the no-library marker backup goes;
+    the resumed stage then takes the same backup again, so a kill after the fold still restores it. A backup that
+    differs (the fold happened) stays."""
+    import importlib.util
+    import json
+
+    from conquer_rl.continual.stream import Stream
+
+    spec = importlib.util.spec_from_file_location("compact_stream", ROOT / "benchmarks" / "compact_stream.py")
+    compact_stream = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compact_stream)
+    run = tmp_path / "run"
+    (run / "library.before-00-a").mkdir(parents=True)
+    (run / "library.before-00-a" / "NO_LIBRARY").touch()
+    (run / "state.json").write_text(json.dumps({"done": ["base"]}))
+    (run / "ewc.safetensors").write_bytes(b"F after base")
+    (run / "ewc.before-00-a.safetensors").write_bytes(b"F after base")
+    compact_stream.compact(run)
+    assert not (run / "library.before-00-a").exists() and not (run / "ewc.before-00-a.safetensors").exists()
+    stream = Stream.__new__(Stream)  # the resumed stage's bookkeeping only
+    stream.out = run
+    stream._restore_or_keep_ewc("00-a")
+    assert (run / "ewc.before-00-a.safetensors").read_bytes() == b"F after base"
+    (run / "ewc.safetensors").write_bytes(b"F after base and 00-a")  # the stage folded its Fisher in, then was killed
+    compact_stream.compact(run)
+    assert (run / "ewc.before-00-a.safetensors").read_bytes() == b"F after base"
+    stream._restore_or_keep_ewc("00-a")  # the next call's rerun of the stage starts from the Fisher it found
+    assert (run / "ewc.safetensors").read_bytes() == b"F after base"

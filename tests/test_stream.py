@@ -321,10 +321,11 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
 
 
 @pytest.mark.parametrize("name, method, done", [("canonical14-conquer-std03-s0", "conquer", 15),
-                                                ("canonical14-finetune-std03-s0", "finetune", 1)])
+                                                ("canonical14-finetune-std03-s0", "finetune", 3),
+                                                ("canonical14-ewc-std03-s0", "ewc", 2)])
 def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_path, name, method, done):
     """The README's command for each GPU stream the device calls continue (`conquer`, finished: base and 14 stages;
-    its `finetune` baseline, begun: base) opens its committed state as it is: a changed default would refuse the
+    its `finetune` and `ewc` baselines, begun) opens its committed state as it is: a changed default would refuse the
     next call as 'another config'."""
     from conquer_rl.cli import build_parser, stream_config
 
@@ -364,6 +365,8 @@ def test_finetune_is_measured(tmp_path):
     assert read_artifact(tmp_path / "ft" / state["skills"][TASKS[1]], SKILL_FORMAT)[1]["mode"] == "full"
     # measured, not assumed: the last row re-evaluates the shared policy on the first task
     assert state["R"][1][0] == pytest.approx(R[1, 0])
+    # one policy passed along, as the paper's fine-tune: no library (each entry would copy a full-parameter skill)
+    assert not (tmp_path / "ft" / "library").exists() and state["library_actions"] == []
 
 
 def test_ewc_consolidates_a_fisher_per_stage_and_leaves_no_backup(tmp_path):

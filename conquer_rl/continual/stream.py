@@ -3,7 +3,8 @@
 
 Stages: `base` (train theta on `base_tasks`, fresh or warm-started from `base_init`, then the backbone's zero-shot
 SR b_j on every task), then one stage per task i: initialise the adapter (method rule), train it with MAPPO for
-`budget` iterations, describe K rollouts, update-or-insert in the library, and evaluate every task j to fill row i
+`budget` iterations, describe K rollouts, update-or-insert in the library (methods with one shared policy keep
+none), and evaluate every task j to fill row i
 of R (and of the task-aware matrix). A stage's skill runs on the stream's theta (`state.json`'s `backbone`, the base
 stage's `backbone.safetensors`; `conquer eval --skill ... --backbone` it).
 Each finished stage is committed to `state.json` atomically; a killed run re-runs the unfinished stage from
@@ -705,10 +706,16 @@ class Stream:
         write_skill_file(path, self.library.load_tensors(entry.id), entry.metadata["skill_meta"])
 
     def _library_update(self, i, task, skill, own, d, route) -> None:
+        """Describe the stage's rollouts and update-or-insert its skill; methods that pass one shared policy along
+        the stream (`finetune`, `ewc`) keep no library, as the paper's: nothing retrieves or routes
+        there, and each entry would be a second copy of the stage's full-parameter skill (0.9 MB on the Go2)."""
         from conquer_sim.tasks import get_task
 
         from ..semantics.describer import RolloutFacts, describe_skill
 
+        self.state["routes"].append(route)
+        if self.routing == "shared":
+            return
         spec = get_task(task)
         rollouts = [RolloutFacts.from_spec(spec, **f) for f in own["facts"]]
         desc = describe_skill(rollouts, K=self.cfg.descriptions)
@@ -723,7 +730,6 @@ class Stream:
         else:
             result = self.library.update_or_insert_texts(self.embedder, tensors, metadata, desc.texts,
                                                          tau=self.cfg.tau)
-        self.state["routes"].append(route)
         self.state["library_actions"].append({"task": task, "action": result.action, "entry": result.entry_id,
                                               "distance": result.distance, "nearest": result.nearest_id})
         self.state.setdefault("entry_of_task", {})[task] = result.entry_id
