@@ -248,3 +248,32 @@ def test_compact_stream_drops_the_backups_a_resumed_baseline_stage_takes_again(t
     assert (run / "ewc.before-00-a.safetensors").read_bytes() == b"F after base"
     stream._restore_or_keep_ewc("00-a")  # the next call's rerun of the stage starts from the Fisher it found
     assert (run / "ewc.safetensors").read_bytes() == b"F after base"
+
+
+def test_device_tree_slims_to_the_kept_results_and_back(tmp_path):
+    """`benchmarks/device_tree.sh slim KEEP`: the checkout holds the code and the kept results only (the tree a device
+    call carries); `back` restores the original branch with every result and removes the slim branch."""
+    repo = tmp_path / "repo"
+    for rel, text in [("code.py", "x = 1\n"), ("results/gpu/a/state.json", "{}"), ("results/gpu/b/big.bin", "b" * 999),
+                      ("results/cpu/c.json", "{}"), ("benchmarks/device_tree.sh",
+                                                     (ROOT / "benchmarks" / "device_tree.sh").read_text())]:
+        (repo / rel).parent.mkdir(parents=True, exist_ok=True)
+        (repo / rel).write_text(text)
+
+    def git(*args):
+        return subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=repo, check=True,
+                              capture_output=True, text=True).stdout
+
+    git("init", "-q", "-b", "main")
+    git("add", "-A")
+    git("commit", "-qm", "all")
+    run = subprocess.run(["bash", "benchmarks/device_tree.sh", "slim", "results/gpu/a"], cwd=repo, check=True,
+                         capture_output=True, text=True, env={**os.environ, "GIT_AUTHOR_NAME": "t",
+                                                              "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+                                                              "GIT_COMMITTER_EMAIL": "t@t"})
+    assert "on device-slim" in run.stdout
+    assert sorted(git("ls-files").split()) == ["benchmarks/device_tree.sh", "code.py", "results/gpu/a/state.json"]
+    assert not (repo / "results/gpu/b").exists() and not (repo / "results/cpu").exists()
+    subprocess.run(["bash", "benchmarks/device_tree.sh", "back"], cwd=repo, check=True, capture_output=True)
+    assert git("rev-parse", "--abbrev-ref", "HEAD").strip() == "main" and "device-slim" not in git("branch")
+    assert (repo / "results/gpu/b/big.bin").read_text() == "b" * 999 and (repo / "results/cpu/c.json").exists()
