@@ -144,7 +144,8 @@ def stream_config(args):
                        eval_episodes=args.eval_episodes or (32 if point else 128), mappo=mappo,
                        resume_within_stage=device.startswith("cuda"),
                        eval_workers=args.eval_workers or default_eval_workers(device, len(tasks)),
-                       eval_stall_s=args.eval_stall or StreamConfig.eval_stall_s, stage_init_std=args.stage_init_std)
+                       eval_stall_s=args.eval_stall or StreamConfig.eval_stall_s, stage_init_std=args.stage_init_std,
+                       ewc_lambda=StreamConfig.ewc_lambda if args.ewc_lambda is None else args.ewc_lambda)
     return cfg
 
 
@@ -265,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "on a GPU one per task, up to the cores less 2)")
     st.add_argument("--stage-init-std", type=float, help="action std every task stage starts from (default: the "
                                                          "retrieved skill's; see conquer train --init-std)")
+    st.add_argument("--ewc-lambda", type=float, help="`ewc`'s penalty weight lambda (default: StreamConfig's, "
+                                                     "5000; benchmarks/ewc_lambda.py sweeps it)")
     st.add_argument("--time-limit", type=float, metavar="S",
                     help="seconds this call may run (e.g. a GPU call's limit): a stage whose training ends with less "
                          "time left than the last stage's evaluations took stops there (exit 0) and the next call "

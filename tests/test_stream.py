@@ -321,11 +321,10 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
 
 
 @pytest.mark.parametrize("name, method, done", [("canonical14-conquer-std03-s0", "conquer", 15),
-                                                ("canonical14-finetune-std03-s0", "finetune", 3),
-                                                ("canonical14-ewc-std03-s0", "ewc", 2)])
+                                                ("canonical14-finetune-std03-s0", "finetune", 3)])
 def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_path, name, method, done):
     """The README's command for each GPU stream the device calls continue (`conquer`, finished: base and 14 stages;
-    its `finetune` and `ewc` baselines, begun) opens its committed state as it is: a changed default would refuse the
+    its `finetune` baseline, begun) opens its committed state as it is: a changed default would refuse the
     next call as 'another config'."""
     from conquer_rl.cli import build_parser, stream_config
 
@@ -371,7 +370,8 @@ def test_finetune_is_measured(tmp_path):
 
 def test_ewc_consolidates_a_fisher_per_stage_and_leaves_no_backup(tmp_path):
     """`ewc`: full-parameter stages with the online-EWC penalty; the consolidated diagonal Fisher (non-negative,
-    finite, not all zero) is kept in ewc.safetensors beside its anchor parameters, and no stage's backup is left."""
+    finite, not all zero, of the policy mean's parameters) is kept in ewc.safetensors beside its anchor parameters,
+    and no stage's backup is left."""
     from safetensors.torch import load_file
 
     s = Stream(config("ewc"), tmp_path / "ewc").run()
@@ -379,6 +379,8 @@ def test_ewc_consolidates_a_fisher_per_stage_and_leaves_no_backup(tmp_path):
     saved = load_file(str(tmp_path / "ewc" / "ewc.safetensors"))
     fisher = [v for k, v in saved.items() if k.startswith("fisher.")]
     assert fisher and all(torch.isfinite(f).all() and (f >= 0).all() for f in fisher)
+    # the policy mean's parameters only: the std (no R entry depends on it) stays free for --stage-init-std
+    assert not [k for k in saved if k.startswith(("fisher.distribution.", "anchor.distribution."))]
     assert sum(float(f.sum()) for f in fisher) > 0 and len(saved) > len(fisher)
     assert not list((tmp_path / "ewc").glob("ewc.before-*"))
 
@@ -954,3 +956,29 @@ def test_a_stage_names_every_card_it_ran_on(uninterrupted, tmp_path):
     assert s.state["stage_cards"]["zz"] == f"NVIDIA H200, NVIDIA H100, {here}"
     card = json.loads((tmp_path / "run" / "summary.json").read_text())["card"]
     assert card.split(", ").count(here) == 1 and {"NVIDIA H200", "NVIDIA H100"} <= set(card.split(", "))
+
+
+def test_ewc_lambda_sweep_measures_how_far_the_penalty_holds_the_policy(tmp_path):
+    """`benchmarks/ewc_lambda.py` on a finished finetune stream: from stage 00's skill and its folded Fisher, the
+    second task is trained under each lambda (the penalty reaches the optimizer: another lambda, other weights from
+    the same seed), its SRs and parameter movement measured and written, and the rule picks the largest lambda within
+    the tolerance of lambda 0's SR on the new task. (Under Adam a huge lambda does not hold the weights still: the
+    normalised penalty step makes them oscillate about the anchor by about the learning rate, 0.014 rms here against
+    0.003 for lambda 0 after 2 iterations, which is why lambda is swept rather than taken large.)"""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ewc_lambda", Path(__file__).resolve().parents[1] / "benchmarks"
+                                                  / "ewc_lambda.py")
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    run = tmp_path / "ft"
+    Stream(config("finetune", budget=1), run, log=lambda *_: None).run()
+    fisher = tmp_path / "sweep" / "ewc-after-stage00.safetensors"
+    fisher.parent.mkdir()
+    sweep.fold_first_fisher(run, "cpu", fisher)
+    free, held = (sweep.sweep_one(run, lam, fisher, tmp_path / "sweep", 2, "cpu") for lam in (0.0, 1e7))
+    assert 0 < free["mean_param_rms_change"] != held["mean_param_rms_change"] > 0
+    assert json.loads((tmp_path / "sweep" / "lambda-1e+07.json").read_text()) == held
+    assert {free["new_task"], free["first_task"]} == set(TASKS) and 0 <= held["sr_new"] <= 1
+    results = [free, {**held, "sr_new": free["sr_new"] - 0.05}]
+    assert sweep.choose(results, 0.10) == 1e7 and sweep.choose(results, 0.01) == 0.0

@@ -6,7 +6,13 @@ next task, lambda * F * (theta - theta*) is added to the gradient before every o
 lambda / 2 * sum F (theta - theta*)^2), so PPO itself is unchanged. The Fisher is the squared gradient of the mean
 log-likelihood of sampled actions per minibatch of 256 observations, averaged over minibatches (a cheap empirical
 estimate; documented deviation from per-sample squares).
+
+Only the policy mean's parameters are consolidated, not the action distribution's std: every R entry is measured
+with the deterministic (mean) policy, so the std protects no measured skill, and a stream's `--stage-init-std`
+restarts it each stage. With the std in F (stop 51's first Go2 run), its Fisher entry (up to 11, against a median of 0.001) pulled
+the std of the Go2's stage 01 from 0.30 back to the anchor's 0.15 within about 100 iterations.
 """
+
 
 from __future__ import annotations
 
@@ -14,6 +20,9 @@ from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
+
+CONSOLIDATED_EXCLUDES = ("distribution.",)
+"""Parameter-name prefixes that EWC leaves free: the action distribution (its std)."""
 
 
 class EWCPenalty:
@@ -74,7 +83,7 @@ def consolidate_fisher(path, skill: str, task: str, backbone: str, decay: float,
     actor = load_policy(skill, task, backbone, device)
     actor.eval()
     obs = _rollout_observations(actor, task, device, seed, steps, worlds)
-    params = {n: p for n, p in actor.named_parameters() if p.requires_grad}
+    params = {n: p for n, p in actor.named_parameters() if p.requires_grad and not n.startswith(CONSOLIDATED_EXCLUDES)}
     fisher = {n: torch.zeros_like(p) for n, p in params.items()}
     g = torch.Generator(device=obs.device).manual_seed(seed)
     chunks = torch.randperm(obs.shape[0], generator=g, device=obs.device).split(batch)
