@@ -982,3 +982,36 @@ def test_ewc_lambda_sweep_measures_how_far_the_penalty_holds_the_policy(tmp_path
     assert {free["new_task"], free["first_task"]} == set(TASKS) and 0 <= held["sr_new"] <= 1
     results = [free, {**held, "sr_new": free["sr_new"] - 0.05}]
     assert sweep.choose(results, 0.10) == 1e7 and sweep.choose(results, 0.01) == 0.0
+
+
+def test_ewc_fisher_is_the_mean_squared_per_sample_score(tmp_path):
+    """`empirical_fisher`: for every policy-mean parameter, the mean over observations of the squared gradient of one
+    observation's log-likelihood of its sampled action (checked against autograd, one observation at a time, with the
+    same seeded draws); the action std is not among the parameters."""
+    from conquer_rl.continual.baselines import empirical_fisher
+    from conquer_rl.train import build_actor
+
+    torch.manual_seed(0)
+    actor = build_actor(TASKS[0], "cpu", mode="full")
+    actor.eval()
+    from conquer_sim.env import PushEnv
+
+    env = PushEnv(TASKS[0], num_envs=6, device="cpu", seed=0)
+    obs = env.reset()["policy"].reshape(6 * env.num_robots, -1)[:6]
+    env.close()
+    fisher, params = empirical_fisher(actor, obs, seed=5, batch=4)
+    assert params and not [n for n in params if n.startswith("distribution.")]
+    g = torch.Generator().manual_seed(5)
+    want = {n: torch.zeros_like(p) for n, p in params.items()}
+    std = actor.distribution.std_param.detach()
+    for idx in torch.randperm(6, generator=g).split(4):
+        with torch.no_grad():
+            mean = actor.mlp(obs[idx])
+        a = mean + std * torch.randn(mean.shape, generator=g)
+        for k in range(len(idx)):
+            actor.zero_grad()
+            torch.distributions.Normal(actor.mlp(obs[idx][k:k + 1]), std).log_prob(a[k:k + 1]).sum().backward()
+            for n, p in params.items():
+                want[n] += (p.grad if p.grad is not None else torch.zeros_like(p)) ** 2 / 6
+    for n in params:
+        assert torch.allclose(fisher[n], want[n], rtol=1e-4, atol=1e-8), n
