@@ -9,7 +9,7 @@ ends; the parent then writes `OUT/sweep.json` with the rule's choice: the larges
 within `--tolerance` (10 points) of lambda 0's, i.e. the strongest consolidation that still learns the new task.
 
     python benchmarks/ewc_lambda.py --run results/gpu/canonical14-finetune-std03-s0 --device cuda \
-        --iterations 150 --lambdas 0 5 50 500 5000 --out $OUT/ewc_lambda
+        --iterations 100 --lambdas 0 0.1 1 10 100 --out $OUT/ewc_lambda
 """
 
 from __future__ import annotations
@@ -79,8 +79,8 @@ def choose(results: list[dict], tolerance: float) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="stream run with a finished stage 00")
-    ap.add_argument("--lambdas", type=float, nargs="+", default=[0, 5, 50, 500, 5000])
-    ap.add_argument("--iterations", type=int, default=150)
+    ap.add_argument("--lambdas", type=float, nargs="+", default=[0, 0.1, 1, 10, 100])
+    ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--tolerance", type=float, default=0.10, help="SR on the new task lambda may cost (0.10)")
     ap.add_argument("--out", required=True)
