@@ -1015,3 +1015,13 @@ def test_ewc_fisher_is_the_mean_squared_per_sample_score(tmp_path):
                 want[n] += (p.grad if p.grad is not None else torch.zeros_like(p)) ** 2 / 6
     for n in params:
         assert torch.allclose(fisher[n], want[n], rtol=1e-4, atol=1e-8), n
+
+
+def test_ewc_lambda_reaches_the_stream_config():
+    """`conquer stream --ewc-lambda L` sets the penalty weight the stream's `ewc` stages use; without it the
+    config keeps the default that the committed runs were made with (so they still resume)."""
+    from conquer_rl.cli import build_parser, stream_config
+
+    args = ["stream", "--method", "ewc", "--stream", ",".join(TASKS)]
+    assert stream_config(build_parser().parse_args(args + ["--ewc-lambda", "10"])).ewc_lambda == 10.0
+    assert stream_config(build_parser().parse_args(args)).ewc_lambda == StreamConfig.ewc_lambda == 5000.0
