@@ -157,7 +157,8 @@ def _cmd_stream(args) -> int:
     out = args.out or f"runs/stream-{cfg.stream.replace('/', '_')}-{args.method}-s{args.seed}"
     summary = Stream(cfg, out, base_from=args.base_from, time_limit_s=args.time_limit).run()
     print(format_table(summary))
-    print(f"\nsummary: {out}/summary.json   library: {out}/library   report: conquer report {out}")
+    library = f"   library: {out}/library" if os.path.isdir(f"{out}/library") else ""  # finetune/ewc keep none
+    print(f"\nsummary: {out}/summary.json{library}   report: conquer report {out}")
     return 0
 
 
