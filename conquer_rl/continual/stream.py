@@ -4,8 +4,7 @@
 Stages: `base` (train theta on `base_tasks`, fresh or warm-started from `base_init`, then the backbone's zero-shot
 SR b_j on every task), then one stage per task i: initialise the adapter (method rule), train it with MAPPO for
 `budget` iterations, describe K rollouts, update-or-insert in the library (methods with one shared policy keep
-none), and evaluate every task j to fill row i
-of R (and of the task-aware matrix). A stage's skill runs on the stream's theta (`state.json`'s `backbone`, the base
+none), and evaluate every task j to fill row i of R (and of the task-aware matrix). A stage's skill runs on the stream's theta (`state.json`'s `backbone`, the base
 stage's `backbone.safetensors`; `conquer eval --skill ... --backbone` it).
 Each finished stage is committed to `state.json` atomically; a killed run re-runs the unfinished stage from
 scratch (its directory is removed and the library restored from the stage's backup), so a resumed run ends with
@@ -707,8 +706,8 @@ class Stream:
 
     def _library_update(self, i, task, skill, own, d, route) -> None:
         """Describe the stage's rollouts and update-or-insert its skill; methods that pass one shared policy along
-        the stream (`finetune`, `ewc`) keep no library, as the paper's: nothing retrieves or routes
-        there, and each entry would be a second copy of the stage's full-parameter skill (0.9 MB on the Go2)."""
+        the stream (`finetune`, `ewc`) keep no library, as the paper's: nothing retrieves or routes there, and each
+        entry would be a second copy of the stage's full-parameter skill (0.9 MB on the Go2)."""
         from conquer_sim.tasks import get_task
 
         from ..semantics.describer import RolloutFacts, describe_skill
