@@ -22,11 +22,10 @@ import time
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file
 
 from conquer_rl.continual.baselines import EWCPenalty, consolidate_fisher
 from conquer_rl.continual.stream import Stream
-from conquer_rl.train import card_name, evaluate_skill, train, write_json
+from conquer_rl.train import card_name, evaluate_skill, latest_checkpoint, train, write_json
 
 
 def open_run(run, device: str) -> Stream:
@@ -41,15 +40,15 @@ def fold_first_fisher(run, device: str, fisher: Path) -> None:
     """ewc.safetensors as the stream holds it after stage 00: its Fisher and anchor on the first task."""
     s = open_run(run, device)
     fisher.unlink(missing_ok=True)
-    consolidate_fisher(fisher, s._abs(s.state["skills"][s.cfg.tasks[0]]), s.cfg.tasks[0], s.backbone,
-                       s.cfg.ewc_decay, device, seed=s.cfg.seed)
+    consolidate_fisher(fisher, s.skill_of(s.cfg.tasks[0]), s.cfg.tasks[0], s.backbone, s.cfg.ewc_decay, device,
+                       seed=s.cfg.seed)
 
 
 def sweep_one(run, lam: float, fisher: Path, out: Path, iterations: int, device: str) -> dict:
     """Train the stream's second task from its first task's skill under the penalty `lam` and measure it."""
     s = open_run(run, device)
     first, second = s.cfg.tasks[:2]
-    init = s._abs(s.state["skills"][first])
+    init = s.skill_of(first)
     cfg = s._train_cfg([second], "full", iterations, s.backbone, init, s.cfg.stage_init_std)
     d = out / f"lambda-{lam:g}"
     t0 = time.perf_counter()
@@ -59,9 +58,8 @@ def sweep_one(run, lam: float, fisher: Path, out: Path, iterations: int, device:
     skill = str(d / "skill.safetensors")
     sr = {t: evaluate_skill(skill, t, episodes=s.cfg.eval_episodes, device=device, seed=s.cfg.eval_seed,
                             backbone=s.backbone)["sr"] for t in (second, first)}
-    anchor = {k[len("anchor."):]: v for k, v in load_file(str(fisher)).items() if k.startswith("anchor.")}
-    after = torch.load(sorted(d.glob("model_*.pt"), key=lambda p: int(p.stem.split("_")[1]))[-1],
-                       map_location="cpu", weights_only=True)["actor_state_dict"]
+    anchor = EWCPenalty.load(fisher, lam).anchor
+    after = torch.load(latest_checkpoint(d), map_location="cpu", weights_only=True)["actor_state_dict"]
     moved = torch.cat([(after[n] - a).flatten() for n, a in anchor.items()])
     result = {"lambda": lam, "iterations": iterations, "card": card_name(device), "new_task": second,
               "first_task": first, "sr_new": sr[second], "sr_first": sr[first], "episodes": s.cfg.eval_episodes,

@@ -223,14 +223,12 @@ def test_compact_stream_drops_the_backups_a_resumed_baseline_stage_takes_again(t
     equals `ewc.safetensors` (the stage has not folded its own Fisher in), and the no-library marker backup goes;
     the resumed stage then takes the same backup again, so a kill after the fold still restores it. A backup that
     differs (the fold happened) stays."""
-    import importlib.util
     import json
+
+    import compact_stream
 
     from conquer_rl.continual.stream import Stream
 
-    spec = importlib.util.spec_from_file_location("compact_stream", ROOT / "benchmarks" / "compact_stream.py")
-    compact_stream = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(compact_stream)
     run = tmp_path / "run"
     (run / "library.before-00-a").mkdir(parents=True)
     (run / "library.before-00-a" / "NO_LIBRARY").touch()
@@ -260,20 +258,21 @@ def test_device_tree_slims_to_the_kept_results_and_back(tmp_path):
         (repo / rel).parent.mkdir(parents=True, exist_ok=True)
         (repo / rel).write_text(text)
 
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@t"}  # a fresh machine may have no git identity: the slim branch commits
+
+    def run(*args):
+        return subprocess.run(args, cwd=repo, env=env, check=True, capture_output=True, text=True).stdout
+
     def git(*args):
-        return subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=repo, check=True,
-                              capture_output=True, text=True).stdout
+        return run("git", *args)
 
     git("init", "-q", "-b", "main")
     git("add", "-A")
     git("commit", "-qm", "all")
-    run = subprocess.run(["bash", "benchmarks/device_tree.sh", "slim", "results/gpu/a"], cwd=repo, check=True,
-                         capture_output=True, text=True, env={**os.environ, "GIT_AUTHOR_NAME": "t",
-                                                              "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
-                                                              "GIT_COMMITTER_EMAIL": "t@t"})
-    assert "on device-slim" in run.stdout
+    assert "on device-slim" in run("bash", "benchmarks/device_tree.sh", "slim", "results/gpu/a")
     assert sorted(git("ls-files").split()) == ["benchmarks/device_tree.sh", "code.py", "results/gpu/a/state.json"]
     assert not (repo / "results/gpu/b").exists() and not (repo / "results/cpu").exists()
-    subprocess.run(["bash", "benchmarks/device_tree.sh", "back"], cwd=repo, check=True, capture_output=True)
+    run("bash", "benchmarks/device_tree.sh", "back")
     assert git("rev-parse", "--abbrev-ref", "HEAD").strip() == "main" and "device-slim" not in git("branch")
     assert (repo / "results/gpu/b/big.bin").read_text() == "b" * 999 and (repo / "results/cpu/c.json").exists()

@@ -4,8 +4,9 @@
 Stages: `base` (train theta on `base_tasks`, fresh or warm-started from `base_init`, then the backbone's zero-shot
 SR b_j on every task), then one stage per task i: initialise the adapter (method rule), train it with MAPPO for
 `budget` iterations, describe K rollouts, update-or-insert in the library (methods with one shared policy keep
-none), and evaluate every task j to fill row i of R (and of the task-aware matrix). A stage's skill runs on the stream's theta (`state.json`'s `backbone`, the base
-stage's `backbone.safetensors`; `conquer eval --skill ... --backbone` it).
+none), and evaluate every task j to fill row i of R (and of the task-aware matrix). A stage's skill runs on the
+stream's theta (`state.json`'s `backbone`, the base stage's `backbone.safetensors`; `conquer eval --skill ...
+--backbone` it).
 Each finished stage is committed to `state.json` atomically; a killed run re-runs the unfinished stage from
 scratch (its directory is removed and the library restored from the stage's backup), so a resumed run ends with
 the same library and R as an uninterrupted one with the same seed. Evaluations are memoised by content (`success_rate`).
