@@ -7,9 +7,13 @@ measure the second task's SR (plasticity), the first task's (retention) and how 
 moved (rms). Each lambda runs in its own process, side by side on one GPU, and writes `OUT/lambda-<value>.json` as it
 ends; the parent then writes `OUT/sweep.json` with the rule's choice: the largest lambda whose SR on the new task is
 within `--tolerance` (10 points) of lambda 0's, i.e. the strongest consolidation that still learns the new task.
+Sweeps run in separate device calls (a finer grid after the first) merge with `--from-results`: the rule over every
+`lambda-*.json` in `--out`, no training.
 
     python benchmarks/ewc_lambda.py --run results/gpu/canonical14-finetune-std03-s0 --device cuda \
         --iterations 100 --lambdas 0 0.1 1 10 100 --out $OUT/ewc_lambda
+    python benchmarks/ewc_lambda.py --run results/gpu/canonical14-finetune-std03-s0 --out benchmarks/results/ewc_lambda \
+        --from-results
 """
 
 from __future__ import annotations
@@ -82,6 +86,8 @@ def main() -> None:
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--tolerance", type=float, default=0.10, help="SR on the new task lambda may cost (0.10)")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--from-results", action="store_true",
+                    help="apply the rule to the lambda-*.json already in --out (sweeps of separate calls) instead")
     ap.add_argument("--one", type=float, help=argparse.SUPPRESS)  # a child process: this lambda only
     a = ap.parse_args()
     out = Path(a.out)
@@ -90,11 +96,16 @@ def main() -> None:
     if a.one is not None:
         sweep_one(a.run, a.one, fisher, out, a.iterations, a.device)
         return
-    fold_first_fisher(a.run, a.device, fisher)
-    children = [subprocess.Popen([sys.executable, __file__, "--run", a.run, "--iterations", str(a.iterations),
-                                  "--device", a.device, "--out", str(out), "--one", str(lam)]) for lam in a.lambdas]
-    failed = [lam for lam, c in zip(a.lambdas, children) if c.wait() != 0]
-    results = [json.loads((out / f"lambda-{lam:g}.json").read_text()) for lam in a.lambdas if lam not in failed]
+    if a.from_results:
+        results = sorted((json.loads(f.read_text()) for f in out.glob("lambda-*.json")), key=lambda r: r["lambda"])
+        failed = []
+    else:
+        fold_first_fisher(a.run, a.device, fisher)
+        children = [subprocess.Popen([sys.executable, __file__, "--run", a.run, "--iterations", str(a.iterations),
+                                      "--device", a.device, "--out", str(out), "--one", str(lam)])
+                    for lam in a.lambdas]
+        failed = [lam for lam, c in zip(a.lambdas, children) if c.wait() != 0]
+        results = [json.loads((out / f"lambda-{lam:g}.json").read_text()) for lam in a.lambdas if lam not in failed]
     sweep = {"run": a.run, "results": results, "failed": failed, "tolerance": a.tolerance,
              "chosen_lambda": choose(results, a.tolerance) if any(r["lambda"] == 0 for r in results) else None}
     write_json(out / "sweep.json", sweep)
@@ -103,7 +114,6 @@ def main() -> None:
               f"{100 * r['sr_first']:.1f}%, mean parameters moved {r['mean_param_rms_change']:.2e} rms, "
               f"{r['train_s']:.0f} s")
     print(f"chosen lambda: {sweep['chosen_lambda']} (tolerance {a.tolerance:g}); failed: {failed}")
-
 
 if __name__ == "__main__":
     main()

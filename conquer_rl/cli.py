@@ -268,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--stage-init-std", type=float, help="action std every task stage starts from (default: the "
                                                          "retrieved skill's; see conquer train --init-std)")
     st.add_argument("--ewc-lambda", type=float, help="`ewc`'s penalty weight lambda (default: StreamConfig's, "
-                                                     "5000; benchmarks/ewc_lambda.py sweeps it)")
+                                                     "0.01, benchmarks/ewc_lambda.py's choice)")
     st.add_argument("--time-limit", type=float, metavar="S",
                     help="seconds this call may run (e.g. a GPU call's limit): a stage whose training ends with less "
                          "time left than the last stage's evaluations took stops there (exit 0) and the next call "

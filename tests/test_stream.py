@@ -321,7 +321,8 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
 
 
 @pytest.mark.parametrize("name, method, done", [("canonical14-conquer-std03-s0", "conquer", 15),
-                                                ("canonical14-finetune-std03-s0", "finetune", 3)])
+                                                ("canonical14-finetune-std03-s0", "finetune", 4),
+                                                ("canonical14-ewc-lam0.01-std03-s0", "ewc", 1)])
 def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_path, name, method, done):
     """The README's command for each GPU stream the device calls continue (`conquer`, finished: base and 14 stages;
     its `finetune` baseline, begun) opens its committed state as it is: a changed default would refuse the
@@ -335,6 +336,24 @@ def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_pat
     assert args.method == method
     s = Stream(stream_config(args), tmp_path / "run", log=lambda *_: None)
     assert s.state == json.loads(committed.read_text()) and len(s.state["done"]) >= done
+
+
+def test_only_the_method_that_reads_a_setting_refuses_to_resume_over_it(tmp_path):
+    """`ewc_lambda` is compared on resume for an `ewc` run only: the committed `ewc` run refuses another lambda, and
+    the `finetune` run (stored with the old default, 5000) still resumes under any."""
+    from conquer_rl.cli import build_parser, stream_config
+
+    for name, lam, refused in (("canonical14-ewc-lam0.01-std03-s0", "0.1", True),
+                               ("canonical14-finetune-std03-s0", "0.1", False)):
+        run = tmp_path / name
+        run.mkdir()
+        (run / "state.json").write_bytes((GPU_STREAM.parent / name / "state.json").read_bytes())
+        args = build_parser().parse_args(readme_stream_args(name).split() + ["--ewc-lambda", lam])
+        if refused:
+            with pytest.raises(ValueError, match="ewc_lambda was 0.01, now 0.1"):
+                Stream(stream_config(args), run, log=lambda *_: None)
+        else:
+            Stream(stream_config(args), run, log=lambda *_: None)
 
 
 def test_stage_init_std_starts_every_task_stage_from_that_std(tmp_path):
@@ -1019,9 +1038,29 @@ def test_ewc_fisher_is_the_mean_squared_per_sample_score(tmp_path):
 
 def test_ewc_lambda_reaches_the_stream_config():
     """`conquer stream --ewc-lambda L` sets the penalty weight the stream's `ewc` stages use; without it the
-    config keeps the default that the committed runs were made with (so they still resume)."""
+    config takes StreamConfig's default (the committed sweep's choice)."""
     from conquer_rl.cli import build_parser, stream_config
 
     args = ["stream", "--method", "ewc", "--stream", ",".join(TASKS)]
     assert stream_config(build_parser().parse_args(args + ["--ewc-lambda", "10"])).ewc_lambda == 10.0
-    assert stream_config(build_parser().parse_args(args)).ewc_lambda == StreamConfig.ewc_lambda == 5000.0
+    assert stream_config(build_parser().parse_args(args)).ewc_lambda == StreamConfig.ewc_lambda == 0.01
+
+
+def test_the_default_ewc_lambda_is_the_committed_sweeps_choice(tmp_path):
+    """The stop-52 sweeps (two device calls) merged by `ewc_lambda.py --from-results` choose the lambda that is
+    StreamConfig's default and that the restarted Go2 `ewc` run was made with."""
+    import shutil
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    for f in (root / "benchmarks" / "results" / "ewc_lambda").glob("lambda-*.json"):
+        shutil.copy(f, tmp_path)
+    subprocess.run([sys.executable, str(root / "benchmarks" / "ewc_lambda.py"), "--run",
+                    "results/gpu/canonical14-finetune-std03-s0", "--out",
+                    str(tmp_path), "--from-results"], check=True, capture_output=True)
+    sweep = json.loads((tmp_path / "sweep.json").read_text())
+    assert len(sweep["results"]) == 7 and sweep["chosen_lambda"] == StreamConfig.ewc_lambda
+    assert sweep == json.loads((root / "benchmarks" / "results" / "ewc_lambda" / "sweep.json").read_text())
+    run = json.loads((GPU_STREAM.parent / "canonical14-ewc-lam0.01-std03-s0" / "state.json").read_text())
+    assert run["config"]["ewc_lambda"] == sweep["chosen_lambda"]

@@ -138,7 +138,9 @@ class StreamConfig:
     tau: float | None = None
     """Duplicate gate (default: the library's calibrated value for its embedder)."""
     embedder: str = "minilm"
-    ewc_lambda: float = 5000.0
+    ewc_lambda: float = 0.01
+    """`ewc`'s penalty weight on the per-sample Fisher: the choice of `benchmarks/ewc_lambda.py`'s sweep on the Go2
+    stream's first transition (stop 52, H200; `benchmarks/results/ewc_lambda/sweep.json`)."""
     ewc_decay: float = 0.9
     multitask_round: int = 0
     """Iterations per task per round for `multitask` (0: budget // 5)."""
@@ -164,11 +166,17 @@ class StreamConfig:
         return d
 
 
+METHOD_SETTINGS = {"ewc_lambda": "ewc", "ewc_decay": "ewc", "multitask_round": "multitask"}
+"""Config keys only one method reads: another method's run resumes whatever they say (a changed default of
+`ewc_lambda`, 5000 until stop 52, leaves the committed `conquer` and `finetune` runs resumable)."""
+
+
 def _comparable(config: dict) -> dict:
     """A stream config as a resume compares it: without the device, the evaluation workers and the PPO settings that
-    change speed, not results, and with PPO settings added after the run began read as their defaults
-    (`comparable_mappo`)."""
-    c = {k: v for k, v in config.items() if k not in ("device", "eval_workers", "eval_stall_s")}
+    change speed, not results, nor the settings of other methods (`METHOD_SETTINGS`), and with PPO settings added
+    after the run began read as their defaults (`comparable_mappo`)."""
+    c = {k: v for k, v in config.items() if k not in ("device", "eval_workers", "eval_stall_s")
+         and METHOD_SETTINGS.get(k, config["method"]) == config["method"]}
     c["mappo"] = comparable_mappo(c.get("mappo"))
     return c
 
