@@ -156,7 +156,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
                          "(make one with `conquer train --mode base`)")
     world, rank, local_rank = _distributed()
     device = cfg.device
-    if world > 1:
+    if world > 1 and str(device).startswith("cuda"):  # NCCL, one GPU per process; on CPU the ranks use gloo
         for k, v in NCCL_SAFE_ENV.items():
             os.environ.setdefault(k, v)
         device = f"cuda:{local_rank}"

@@ -58,3 +58,50 @@ def test_two_process_gradients_equal_one_process(tmp_path):
     assert set(reduced) == set(single) and len(single) > 10
     for n in single:
         assert torch.allclose(reduced[n], single[n], atol=1e-6, rtol=1e-5), n
+
+
+def _scaling_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "train_scaling.py"
+    spec = importlib.util.spec_from_file_location("train_scaling", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod, path
+
+
+def test_steady_rate_leaves_out_the_first_chunk():
+    """The first chunk holds compilation and warm-up: 2 chunks of 10 iterations at 100 and 300 env-steps/s (1,000
+    env steps each) give 300; one chunk is its own rate."""
+    mod, _ = _scaling_module()
+    chunks = [{"iterations": [0, 10], "env_steps_per_s": 100.0}, {"iterations": [10, 20], "env_steps_per_s": 300.0},
+              {"iterations": [20, 30], "env_steps_per_s": 150.0}]
+    summary = {"iterations": 30, "env_steps": 3000, "chunks": chunks}
+    assert abs(mod.steady_rate(summary) - 2000 / (1000 / 300 + 1000 / 150)) < 1e-9
+    assert mod.steady_rate({**summary, "chunks": chunks[:1]}) == 100.0
+
+
+def test_train_scaling_runs_conquer_train_data_parallel_over_gloo(tmp_path):
+    """`benchmarks/train_scaling.py` on CPU: `conquer train` under torchrun with 1 and 2 processes (gloo), the same
+    worlds per process and the same total sample budget (2 processes: half the iterations), SR curves at the same env
+    steps, efficiency against the 1-process rate; a count the host cannot run (4 on 2 cores) is recorded as not run."""
+    import json
+    import subprocess
+    import sys
+
+    _, path = _scaling_module()
+    out = tmp_path / "scaling"
+    subprocess.run([sys.executable, str(path), "--task", "1d-cube-flat-point-mini", "--gpus", "1", "2",
+                    str(max(4, (os.cpu_count() or 1) + 1)), "--iterations", "4", "--eval-every", "4",
+                    "--eval-episodes", "4", "--num-envs", "8", "--device", "cpu", "--out", str(out)],
+                   check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    rec = json.loads((out / "scaling.json").read_text())
+    one, two = rec["results"]
+    assert (one["gpus"], two["gpus"]) == (1, 2) and one["efficiency"] == 1.0
+    assert (one["iterations"], two["iterations"]) == (4, 2) and one["env_steps"] == two["env_steps"] == 4 * 48 * 8
+    assert (one["worlds_per_gpu"], two["worlds"]) == (8, 16)
+    assert two["efficiency"] == two["env_steps_per_s"] / (2 * one["env_steps_per_s"]) > 0
+    assert [p["env_steps"] for p in one["sr_curve"]] == [p["env_steps"] for p in two["sr_curve"]] == [1536]
+    assert rec["not_run"][0]["gpus"] > (os.cpu_count() or 1) and rec["card"].startswith("cpu")
+    assert json.loads((out / "runs" / "gpus-2" / "summary.json").read_text())["gpus"] == 2
