@@ -213,6 +213,13 @@ def test_report_shows_an_unfinished_runs_matrix_so_far(tmp_path):
     assert rows[0] == ["run", "row"] + TASKS3 and rows[2][1:] == ["00-t-flat", "80.0000", "30.0000", "20.0000"]
     write_report(_write_runs(tmp_path / "done"), tmp_path / "rep2")
     assert not (tmp_path / "rep2" / "progress.md").exists()
+    begun = tmp_path / "runs" / "ewc_s0"  # a run begun on the device with no stage finished: a note, not an error
+    begun.mkdir()
+    (begun / "summary.json").write_text(json.dumps({**s, "method": "ewc", "R": []}))
+    res = write_report([tmp_path / "runs"], tmp_path / "rep3")
+    assert list(res["methods"]) == ["conquer"] and any("no finished stage yet; left out" in n for n in res["notes"])
+    with pytest.raises(ValueError, match="has a finished stage"):
+        write_report([begun], tmp_path / "rep4")
 
 
 def test_report_pairs_each_method_with_conquer_on_shared_seeds(tmp_path):

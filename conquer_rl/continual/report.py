@@ -323,6 +323,9 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
     runs: list[tuple[Path, StreamResult]] = []
     for d in run_dirs:
         for p in find_summaries(Path(d)):
+            if not json.loads(p.read_text()).get("R"):  # a run begun on the device, no stage finished yet
+                notes.append(f"{p}: no finished stage yet; left out")
+                continue
             r = StreamResult.load(p)
             rr = r.with_metrics()
             for k in ("final_sr", "fwt", "bwt"):
@@ -336,6 +339,8 @@ def write_report(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict:
                 prefix = _prefix_sentence(rr)
                 notes.append(note + (f"; {prefix}" if prefix else ""))
             runs.append((p, rr))
+    if not runs:
+        raise ValueError(f"no run in {[str(d) for d in run_dirs]} has a finished stage: nothing to report")
     task_ids = runs[0][1].task_ids
     for p, r in runs[1:]:
         if r.task_ids != task_ids:
