@@ -115,5 +115,6 @@ def main() -> None:
               f"{r['train_s']:.0f} s")
     print(f"chosen lambda: {sweep['chosen_lambda']} (tolerance {a.tolerance:g}); failed: {failed}")
 
+
 if __name__ == "__main__":
     main()
