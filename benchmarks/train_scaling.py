@@ -53,7 +53,8 @@ def run_one(task: str, gpus: int, iterations: int, eval_every: int, args, run_di
     env = {**os.environ, **NCCL_SAFE_ENV}
     subprocess.run(cmd, check=True, env=env)
     s = json.loads((run_dir / "summary.json").read_text())
-    return {"gpus": gpus, "env_steps_per_s": steady_rate(s), "end_to_end_env_steps_per_s": s["env_steps"] / s["train_s"],
+    return {"gpus": gpus, "env_steps_per_s": steady_rate(s),
+            "end_to_end_env_steps_per_s": s["env_steps"] / s["train_s"],
             "iterations": s["iterations"], "env_steps": s["env_steps"], "train_s": s["train_s"],
             "worlds": s["num_worlds"], "worlds_per_gpu": s["num_worlds"] // gpus, "card": s["card"],
             "cuda_graph": any(c.get("cuda_graph") for c in s["chunks"]),
@@ -78,13 +79,14 @@ def main() -> None:
         ap.error("--gpus must start with 1: efficiency is against the 1-GPU rate")
     out = Path(a.out)
     runs = Path(a.runs) if a.runs else out / "runs"
-    have = torch.cuda.device_count() if a.device.startswith("cuda") else os.cpu_count()
+    cuda = a.device.startswith("cuda")
+    have = torch.cuda.device_count() if cuda else os.cpu_count()
     results, not_run = [], []
     record = {"task": a.task, "device": a.device, "card": card_name(a.device), "iterations_1gpu": a.iterations,
               "results": results, "not_run": not_run}
     for g in a.gpus:
         if g > have:
-            not_run.append({"gpus": g, "why": f"the host has {have} {'GPU' if a.device.startswith('cuda') else 'core'}(s)"})
+            not_run.append({"gpus": g, "why": f"the host has {have} {'GPU' if cuda else 'core'}(s)"})
             continue
         if a.iterations % g or a.eval_every % g:
             ap.error(f"--iterations and --eval-every must divide by every GPU count ({g})")
