@@ -2,6 +2,7 @@
 R_Ti = R_ii under task-aware routing, a measured fine-tune baseline, refusal of a changed config, and a kill -9
 mid-stage whose resumed run ends with the same library as an uninterrupted one."""
 
+import dataclasses
 import json
 import os
 import re
@@ -339,21 +340,28 @@ def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_pat
 
 
 def test_only_the_method_that_reads_a_setting_refuses_to_resume_over_it(tmp_path):
-    """`ewc_lambda` is compared on resume for an `ewc` run only: the committed `ewc` run refuses another lambda, and
-    the `finetune` run (stored with the old default, 5000) still resumes under any."""
+    """`ewc_lambda` is compared on resume for an `ewc` run only, and only once a penalised stage (01 on) has begun:
+    the committed `ewc` run (stage 00 trained: no result depends on lambda yet) takes another lambda and keeps it in
+    its state; with stage 01 begun it refuses. The `finetune` run (stored with the old default, 5000) resumes under
+    any lambda."""
     from conquer_rl.cli import build_parser, stream_config
 
-    for name, lam, refused in (("canonical14-ewc-lam0.01-std03-s0", "0.1", True),
-                               ("canonical14-finetune-std03-s0", "0.1", False)):
+    def open_with(name, lam, run):
+        args = build_parser().parse_args(readme_stream_args(name).split() + ["--ewc-lambda", lam])
+        return Stream(stream_config(args), run, log=logs.append)
+
+    logs = []
+    for name in ("canonical14-ewc-lam0.01-std03-s0", "canonical14-finetune-std03-s0"):
         run = tmp_path / name
         run.mkdir()
         (run / "state.json").write_bytes((GPU_STREAM.parent / name / "state.json").read_bytes())
-        args = build_parser().parse_args(readme_stream_args(name).split() + ["--ewc-lambda", lam])
-        if refused:
-            with pytest.raises(ValueError, match="ewc_lambda was 0.01, now 0.1"):
-                Stream(stream_config(args), run, log=lambda *_: None)
-        else:
-            Stream(stream_config(args), run, log=lambda *_: None)
+        open_with(name, "0.1", run)
+    ewc = tmp_path / "canonical14-ewc-lam0.01-std03-s0"
+    assert json.loads((ewc / "state.json").read_text())["config"]["ewc_lambda"] == 0.1
+    assert any("ewc lambda changed from 0.01 to 0.1 (no penalised stage begun)" in m for m in logs)
+    (ewc / "stages" / "01-1d-cube-rough").mkdir(parents=True)
+    with pytest.raises(ValueError, match="ewc_lambda was 0.1, now 0.3"):
+        open_with("canonical14-ewc-lam0.01-std03-s0", "0.3", ewc)
 
 
 def test_stage_init_std_starts_every_task_stage_from_that_std(tmp_path):
@@ -980,27 +988,66 @@ def test_a_stage_names_every_card_it_ran_on(uninterrupted, tmp_path):
 def test_ewc_lambda_sweep_measures_how_far_the_penalty_holds_the_policy(tmp_path):
     """`benchmarks/ewc_lambda.py` on a finished finetune stream: from stage 00's skill and its folded Fisher, the
     second task is trained under each lambda (the penalty reaches the optimizer: another lambda, other weights from
-    the same seed), its SRs and parameter movement measured and written, and the rule picks the largest lambda within
-    the tolerance of lambda 0's SR on the new task. (Under Adam a huge lambda does not hold the weights still: the
-    normalised penalty step makes them oscillate about the anchor by about the learning rate, 0.014 rms here against
-    0.003 for lambda 0 after 2 iterations, which is why lambda is swept rather than taken large.)"""
+    the same seed), its SRs and parameter movement measured and written, and each rule picks its lambda: `plasticity`
+    the largest within the tolerance of lambda 0's SR on the new task, `mean` the best mean SR over the transition's
+    tasks. (Under Adam a huge lambda does not hold the weights still: the normalised penalty step makes them oscillate
+    about the anchor by about the learning rate, 0.014 rms here against 0.003 for lambda 0 after 2 iterations, which
+    is why lambda is swept rather than taken large.)"""
+    sweep = _ewc_lambda_module()
+    run = tmp_path / "ft"
+    Stream(config("finetune", budget=1), run, log=lambda *_: None).run()
+    fisher = tmp_path / "sweep" / "ewc-before-stage01.safetensors"
+    fisher.parent.mkdir()
+    sweep.fold_fisher(run, "cpu", fisher, 1)
+    free, held = (sweep.sweep_one(run, lam, fisher, tmp_path / "sweep", 2, "cpu") for lam in (0.0, 1e7))
+    assert 0 < free["mean_param_rms_change"] != held["mean_param_rms_change"] > 0
+    assert json.loads((tmp_path / "sweep" / "lambda-1e+07.json").read_text()) == held
+    assert {free["new_task"], free["first_task"]} == set(TASKS) and 0 <= held["sr_new"] <= 1
+    assert free["mean_sr"] == (free["sr_new"] + free["sr_first"]) / 2 and free["sr_earlier"] == {
+        TASKS[0]: free["sr_first"]}
+    results = [{**free, "sr_new": 0.8, "mean_sr": 0.7}, {**held, "sr_new": 0.75, "mean_sr": 0.8}]
+    assert sweep.choose(results, 0.10, "plasticity") == 1e7 and sweep.choose(results, 0.01, "plasticity") == 0.0
+    assert sweep.choose(results, 0.0, "mean") == 1e7
+    assert sweep.choose([results[0], {**results[1], "mean_sr": 0.6}], 0.0, "mean") == 0.0
+
+
+def test_ewc_lambda_sweep_at_a_later_transition_folds_every_earlier_task(tmp_path):
+    """`--stage K`: the Fisher is folded online over tasks 0..K-1 (decay times the first task's plus the second's, each
+    at its stage's skill, repeatable for a seed; the anchor at stage K-1's skill), task K trains from stage K-1's
+    skill, and every earlier task is measured."""
+    from safetensors.torch import load_file
+
+    from conquer_rl.continual.baselines import consolidate_fisher
+
+    sweep = _ewc_lambda_module()
+    tasks = (*TASKS, "1d-tri-flat-point-mini-2s")
+    run = tmp_path / "ft"
+    cfg = dataclasses.replace(config("finetune", budget=1), stream=",".join(tasks), tasks=tasks)
+    Stream(cfg, run, log=lambda *_: None).run()
+    s = Stream.open(run, log=lambda *_: None)
+    fisher, first, second = (tmp_path / f"{n}.safetensors" for n in ("both", "first", "second"))
+    sweep.fold_fisher(run, "cpu", fisher, 2)
+    for f, k in ((first, 0), (second, 1)):
+        consolidate_fisher(f, s.skill_of(tasks[k]), tasks[k], s.backbone, s.cfg.ewc_decay, "cpu", seed=s.cfg.seed)
+    both, one, two = (load_file(str(f)) for f in (fisher, first, second))
+    anchors = [k for k in both if k.startswith("anchor.")]
+    assert all(torch.equal(both[k], two[k]) for k in anchors) and any(not torch.equal(both[k], one[k])
+                                                                      for k in anchors)
+    for k in (k for k in both if k.startswith("fisher.")):
+        assert torch.allclose(both[k], two[k] + s.cfg.ewc_decay * one[k], rtol=1e-5, atol=1e-12), k
+    r = sweep.sweep_one(run, 1.0, fisher, tmp_path / "sweep", 1, "cpu", stage=2)
+    assert r["stage"] == 2 and r["new_task"] == tasks[2] and list(r["sr_earlier"]) == list(tasks[:2])
+    assert abs(r["mean_sr"] - (r["sr_new"] + sum(r["sr_earlier"].values())) / 3) < 1e-12
+
+
+def _ewc_lambda_module():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("ewc_lambda", Path(__file__).resolve().parents[1] / "benchmarks"
                                                   / "ewc_lambda.py")
     sweep = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(sweep)
-    run = tmp_path / "ft"
-    Stream(config("finetune", budget=1), run, log=lambda *_: None).run()
-    fisher = tmp_path / "sweep" / "ewc-after-stage00.safetensors"
-    fisher.parent.mkdir()
-    sweep.fold_first_fisher(run, "cpu", fisher)
-    free, held = (sweep.sweep_one(run, lam, fisher, tmp_path / "sweep", 2, "cpu") for lam in (0.0, 1e7))
-    assert 0 < free["mean_param_rms_change"] != held["mean_param_rms_change"] > 0
-    assert json.loads((tmp_path / "sweep" / "lambda-1e+07.json").read_text()) == held
-    assert {free["new_task"], free["first_task"]} == set(TASKS) and 0 <= held["sr_new"] <= 1
-    results = [free, {**held, "sr_new": free["sr_new"] - 0.05}]
-    assert sweep.choose(results, 0.10) == 1e7 and sweep.choose(results, 0.01) == 0.0
+    return sweep
 
 
 def test_ewc_fisher_is_the_mean_squared_per_sample_score(tmp_path):
@@ -1047,8 +1094,9 @@ def test_ewc_lambda_reaches_the_stream_config():
 
 
 def test_the_default_ewc_lambda_is_the_committed_sweeps_choice(tmp_path):
-    """The stop-52 sweeps (two device calls) merged by `ewc_lambda.py --from-results` choose the lambda that is
-    StreamConfig's default and that the restarted Go2 `ewc` run was made with."""
+    """The stop-52 sweeps of the first transition (two device calls) merged by `ewc_lambda.py --from-results` choose,
+    under the plasticity rule they were run with, the lambda that is StreamConfig's default and that the restarted Go2
+    `ewc` run was begun with."""
     import shutil
     import subprocess
     import sys
@@ -1058,7 +1106,7 @@ def test_the_default_ewc_lambda_is_the_committed_sweeps_choice(tmp_path):
         shutil.copy(f, tmp_path)
     subprocess.run([sys.executable, str(root / "benchmarks" / "ewc_lambda.py"), "--run",
                     "results/gpu/canonical14-finetune-std03-s0", "--out",
-                    str(tmp_path), "--from-results"], check=True, capture_output=True)
+                    str(tmp_path), "--rule", "plasticity", "--from-results"], check=True, capture_output=True)
     sweep = json.loads((tmp_path / "sweep.json").read_text())
     assert len(sweep["results"]) == 7 and sweep["chosen_lambda"] == StreamConfig.ewc_lambda
     assert sweep == json.loads((root / "benchmarks" / "results" / "ewc_lambda" / "sweep.json").read_text())

@@ -65,12 +65,13 @@ def _rollout_observations(actor, task: str, device: str, seed: int, steps: int, 
     net = actor.mlp
     obs = env.reset()
     E, n = env.num_envs, env.num_robots
+    g = torch.Generator(device).manual_seed(seed)  # the rollout's actions, and so the Fisher, repeat for a seed
     out = []
     for _ in range(steps):
         x = obs["policy"].reshape(E * n, -1)
         out.append(x.clone())
         mean = net(x)
-        a = mean + actor.distribution.std_param * torch.randn_like(mean)
+        a = mean + actor.distribution.std_param * torch.randn(mean.shape, generator=g, device=mean.device)
         obs, *_ = env.step(a.reshape(E, n, -1))
     env.close()
     return torch.cat(out)

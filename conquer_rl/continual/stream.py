@@ -259,6 +259,13 @@ class Stream:
             state = json.loads(self.state_path.read_text())
             stored, now = _comparable(state["config"]), _comparable(cfg_json)
             changed = config_changes(stored, now)
+            old_lam, new_lam = changed.pop("ewc_lambda", (None, None))  # compared for `ewc` runs only
+            if new_lam is not None and (changed or self._penalised_stage_begun()):
+                changed["ewc_lambda"] = (old_lam, new_lam)
+            elif new_lam is not None:  # no result depends on lambda yet: stage 00 trains and folds without it
+                self.log(f"[stream] ewc lambda changed from {old_lam} to {new_lam} (no penalised stage begun)")
+                state["config"]["ewc_lambda"] = new_lam
+                write_json(self.state_path, state)
             old_it, new_it = changed.pop("base_iterations", (None, None))
             if new_it is not None and (changed or "base" in state["done"] or new_it < old_it):
                 changed["base_iterations"] = (old_it, new_it)
@@ -275,6 +282,10 @@ class Stream:
                  "library_actions": [], "card": card_name(self.cfg.device), "wall_s": 0.0}
         write_json(self.state_path, state)
         return state
+
+    def _penalised_stage_begun(self) -> bool:
+        """Whether an `ewc` stage trained under the penalty has begun (stage 01 on: stage 00 has no Fisher yet)."""
+        return len(self.cfg.tasks) > 1 and (self.out / "stages" / f"01-{self.cfg.tasks[1]}").exists()
 
     def _stage_cards(self, stage: str) -> str:
         """The cards a stage ran on: every card its training ran on (a stage resumed on another machine has several,
