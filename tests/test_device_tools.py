@@ -276,3 +276,24 @@ def test_device_tree_slims_to_the_kept_results_and_back(tmp_path):
     run("bash", "benchmarks/device_tree.sh", "back")
     assert git("rev-parse", "--abbrev-ref", "HEAD").strip() == "main" and "device-slim" not in git("branch")
     assert (repo / "results/gpu/b/big.bin").read_text() == "b" * 999 and (repo / "results/cpu/c.json").exists()
+
+
+def test_stream_it_times_splits_the_log_by_call_and_stage(tmp_path):
+    """`benchmarks/stream_it_times.py`: each `[stream] stage` line opens a stretch (one call's training of one
+    stage); a stretch without iterations (a call that only evaluated) gives no record; the packed log reads alike."""
+    import lzma
+
+    import stream_it_times
+
+    it = "[it {}/500] steps/s=1 collect=0.1s learn=0.1s success_rate=0.5 it_time={}s"
+    log = "\n".join(["[stream] stage 1/2 00-a (finetune); 0 s this call", it.format(0, 9.0), it.format(1, 0.5),
+                     it.format(2, 0.7), "[stream] stage 1/2 00-a (finetune); 0 s this call",
+                     "resuming /tmp/x from model_2.pt (iteration 3)", it.format(3, 1.25), it.format(4, 1.75),
+                     "[stream] stage 2/2 01-b (finetune); 0 s this call", "[stream] finished 01-b; ETA 0 s"])
+    got = stream_it_times.stretches(log)
+    assert got == [{"stage": "00-a", "iterations": [0, 2], "n": 3, "median_it_s": 0.7, "min_it_s": 0.5,
+                    "max_it_s": 9.0},
+                   {"stage": "00-a", "iterations": [3, 4], "n": 2, "median_it_s": 1.5, "min_it_s": 1.25,
+                    "max_it_s": 1.75}]
+    (tmp_path / "stream.log.xz").write_bytes(lzma.compress(log.encode()))
+    assert stream_it_times.read_log(tmp_path) == log
