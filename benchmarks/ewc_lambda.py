@@ -119,6 +119,8 @@ def main() -> None:
     if a.from_results:
         results = sorted((json.loads(f.read_text()) for f in out.glob("lambda-*.json")), key=lambda r: r["lambda"])
         failed = []
+        if len({r.get("stage", 1) for r in results}) > 1:
+            ap.error(f"{out} holds sweeps of several transitions: merge one --stage at a time")
     else:
         fold_fisher(a.run, a.device, fisher, a.stage)
         children = [subprocess.Popen([sys.executable, __file__, "--run", a.run, "--stage", str(a.stage),
