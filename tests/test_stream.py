@@ -1112,3 +1112,7 @@ def test_the_default_ewc_lambda_is_the_committed_sweeps_choice(tmp_path):
     assert sweep == json.loads((root / "benchmarks" / "results" / "ewc_lambda" / "sweep.json").read_text())
     run = json.loads((GPU_STREAM.parent / "canonical14-ewc-lam0.01-std03-s0" / "state.json").read_text())
     assert run["config"]["ewc_lambda"] == sweep["chosen_lambda"]
+    (tmp_path / "lambda-5.json").write_text(json.dumps({**sweep["results"][0], "lambda": 5.0, "stage": 2}))
+    mixed = subprocess.run([sys.executable, str(root / "benchmarks" / "ewc_lambda.py"), "--run", "x", "--out",
+                            str(tmp_path), "--from-results"], capture_output=True, text=True)
+    assert mixed.returncode == 2 and "sweeps of several transitions" in mixed.stderr
