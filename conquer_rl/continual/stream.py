@@ -260,21 +260,13 @@ class Stream:
             state = json.loads(self.state_path.read_text())
             stored, now = _comparable(state["config"]), _comparable(cfg_json)
             changed = config_changes(stored, now)
-            old_lam, new_lam = changed.pop("ewc_lambda", (None, None))  # compared for `ewc` runs only
-            if new_lam is not None and (changed or self._penalised_stage_begun()):
-                changed["ewc_lambda"] = (old_lam, new_lam)
-            elif new_lam is not None:  # no result depends on lambda yet: stage 00 trains and folds without it
-                self.log(f"[stream] ewc lambda changed from {old_lam} to {new_lam} (no penalised stage begun)")
-                state["config"]["ewc_lambda"] = new_lam
+            only = next(iter(changed.items())) if len(changed) == 1 else None
+            if only and (line := self._unused_setting_change(state, *only)):
+                key, (_, new) = only
+                self.log(f"[stream] {line}")
+                state["config"][key] = new
                 write_json(self.state_path, state)
-            old_it, new_it = changed.pop("base_iterations", (None, None))
-            if new_it is not None and (changed or "base" in state["done"] or new_it < old_it):
-                changed["base_iterations"] = (old_it, new_it)
-            elif new_it is not None:  # more base training while the base stage is unfinished: it continues
-                self.log(f"[stream] base training raised from {old_it} to {new_it} iterations (base stage unfinished)")
-                state["config"]["base_iterations"] = new_it
-                write_json(self.state_path, state)
-            if changed:
+            elif changed:
                 raise ValueError(f"{self.out} holds a stream run with another config; refusing to resume: "
                                  + describe_changes(changed) + " (use another --out or the same arguments)")
             return state
@@ -284,9 +276,18 @@ class Stream:
         write_json(self.state_path, state)
         return state
 
-    def _penalised_stage_begun(self) -> bool:
-        """Whether an `ewc` stage trained under the penalty has begun (stage 01 on: stage 00 has no Fisher yet)."""
-        return len(self.cfg.tasks) > 1 and (self.out / "stages" / f"01-{self.cfg.tasks[1]}").exists()
+    def _unused_setting_change(self, state: dict, key: str, change: tuple) -> str | None:
+        """The log line for a resume's one changed setting that no result depends on yet, else None (refused): more
+        base iterations while the base stage is unfinished (its training continues); `ewc`'s lambda before a
+        penalised stage has begun (stage 00 trains and folds its Fisher without it; `_comparable` leaves lambda out
+        for the other methods)."""
+        old, new = change
+        if key == "base_iterations" and "base" not in state["done"] and new > old:
+            return f"base training raised from {old} to {new} iterations (base stage unfinished)"
+        penalised_begun = len(self.cfg.tasks) > 1 and (self.out / "stages" / f"01-{self.cfg.tasks[1]}").exists()
+        if key == "ewc_lambda" and not penalised_begun:
+            return f"ewc lambda changed from {old} to {new} (no penalised stage begun)"
+        return None
 
     def _stage_cards(self, stage: str) -> str:
         """The cards a stage ran on: every card its training ran on (a stage resumed on another machine has several,
