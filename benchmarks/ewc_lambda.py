@@ -72,16 +72,22 @@ def sweep_one(run, lam: float, fisher: Path, out: Path, iterations: int, device:
     moved = torch.cat([(after[n] - a).flatten() for n, a in anchor.items()])
     result = {"lambda": lam, "stage": stage, "iterations": iterations, "card": card_name(device), "new_task": new,
               "first_task": earlier[0], "sr_new": sr[new], "sr_first": sr[earlier[0]],
-              "sr_earlier": {t: sr[t] for t in earlier}, "mean_sr": sum(sr.values()) / len(sr),
-              "episodes": s.cfg.eval_episodes, "mean_param_rms_change": float(moved.pow(2).mean().sqrt()),
-              "train_s": train_s}
+              "sr_earlier": {t: sr[t] for t in earlier}, "episodes": s.cfg.eval_episodes,
+              "mean_param_rms_change": float(moved.pow(2).mean().sqrt()), "train_s": train_s}
+    result["mean_sr"] = mean_sr(result)
     write_json(out / f"lambda-{lam:g}.json", result)
     return result
 
 
+def earlier_srs(r: dict) -> dict:
+    """{task: SR} on the tasks before the transition's (results written before `sr_earlier` was: the first task)."""
+    return r.get("sr_earlier", {r["first_task"]: r["sr_first"]})
+
+
 def mean_sr(r: dict) -> float:
-    """Mean SR over the transition's tasks (results of stage 1 written before `mean_sr` was: its two tasks)."""
-    return r["mean_sr"] if "mean_sr" in r else (r["sr_new"] + r["sr_first"]) / 2
+    """Mean SR over the transition's tasks, the new one and every earlier one (as recorded where it is)."""
+    srs = [r["sr_new"], *earlier_srs(r).values()]
+    return r.get("mean_sr", sum(srs) / len(srs))
 
 
 def choose(results: list[dict], tolerance: float, rule: str = "mean") -> float:
@@ -133,12 +139,12 @@ def main() -> None:
              "chosen_lambda": choose(results, a.tolerance, a.rule) if decidable else None}
     write_json(out / "sweep.json", sweep)
     for r in results:
-        earlier = ", ".join(f"{t} {100 * v:.1f}%" for t, v in r.get("sr_earlier", {r["first_task"]: r["sr_first"]})
-                            .items())
+        earlier = ", ".join(f"{t} {100 * v:.1f}%" for t, v in earlier_srs(r).items())
         print(f"lambda {r['lambda']:g}: {r['new_task']} {100 * r['sr_new']:.1f}%, {earlier}; mean "
               f"{100 * mean_sr(r):.1f}%, mean parameters moved {r['mean_param_rms_change']:.2e} rms, "
               f"{r['train_s']:.0f} s")
     print(f"chosen lambda: {sweep['chosen_lambda']} (rule {a.rule}, tolerance {a.tolerance:g}); failed: {failed}")
+
 
 if __name__ == "__main__":
     main()
