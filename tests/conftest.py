@@ -1,6 +1,8 @@
 """Shared settings: quiet Warp, CPU only, a per-session object-asset cache."""
 
+import importlib.util
 import os
+from pathlib import Path
 
 import pytest
 
@@ -13,3 +15,12 @@ def quiet_warp():
 
     quiet_warp()
     yield
+
+
+def load_benchmark(name: str):
+    """The script `benchmarks/<name>.py` as a module (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "benchmarks"
+                                                  / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

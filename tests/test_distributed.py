@@ -3,9 +3,11 @@ what one process computes on the whole batch."""
 
 import os
 import socket
+from pathlib import Path
 
 import torch
 import torch.multiprocessing as mp
+from conftest import load_benchmark
 
 from conquer_rl.mappo import ConquerRunner, MappoConfig, train_cfg
 
@@ -60,21 +62,10 @@ def test_two_process_gradients_equal_one_process(tmp_path):
         assert torch.allclose(reduced[n], single[n], atol=1e-6, rtol=1e-5), n
 
 
-def _scaling_module():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "train_scaling.py"
-    spec = importlib.util.spec_from_file_location("train_scaling", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod, path
-
-
 def test_steady_rate_leaves_out_the_first_chunk():
     """The first chunk holds compilation and warm-up: 2 chunks of 10 iterations at 100 and 300 env-steps/s (1,000
     env steps each) give 300; one chunk is its own rate."""
-    mod, _ = _scaling_module()
+    mod = load_benchmark("train_scaling")
     chunks = [{"iterations": [0, 10], "env_steps_per_s": 100.0}, {"iterations": [10, 20], "env_steps_per_s": 300.0},
               {"iterations": [20, 30], "env_steps_per_s": 150.0}]
     summary = {"iterations": 30, "env_steps": 3000, "chunks": chunks}
@@ -90,7 +81,7 @@ def test_train_scaling_runs_conquer_train_data_parallel_over_gloo(tmp_path):
     import subprocess
     import sys
 
-    _, path = _scaling_module()
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "train_scaling.py"
     out = tmp_path / "scaling"
     subprocess.run([sys.executable, str(path), "--task", "1d-cube-flat-point-mini", "--gpus", "1", "2",
                     str(max(4, (os.cpu_count() or 1) + 1)), "--iterations", "4", "--eval-every", "4",

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import load_benchmark
 
 from conquer_rl.continual import metrics
 from conquer_rl.continual.stream import (Stream, StreamConfig, format_table, iteration_seconds_guess, stream_eta,
@@ -993,7 +994,7 @@ def test_ewc_lambda_sweep_measures_how_far_the_penalty_holds_the_policy(tmp_path
     tasks. (Under Adam a huge lambda does not hold the weights still: the normalised penalty step makes them oscillate
     about the anchor by about the learning rate, 0.014 rms here against 0.003 for lambda 0 after 2 iterations, which
     is why lambda is swept rather than taken large.)"""
-    sweep = _ewc_lambda_module()
+    sweep = load_benchmark("ewc_lambda")
     run = tmp_path / "ft"
     Stream(config("finetune", budget=1), run, log=lambda *_: None).run()
     fisher = tmp_path / "sweep" / "ewc-before-stage01.safetensors"
@@ -1019,7 +1020,7 @@ def test_ewc_lambda_sweep_at_a_later_transition_folds_every_earlier_task(tmp_pat
 
     from conquer_rl.continual.baselines import consolidate_fisher
 
-    sweep = _ewc_lambda_module()
+    sweep = load_benchmark("ewc_lambda")
     tasks = (*TASKS, "1d-tri-flat-point-mini-2s")
     run = tmp_path / "ft"
     cfg = dataclasses.replace(config("finetune", budget=1), stream=",".join(tasks), tasks=tasks)
@@ -1038,16 +1039,6 @@ def test_ewc_lambda_sweep_at_a_later_transition_folds_every_earlier_task(tmp_pat
     r = sweep.sweep_one(run, 1.0, fisher, tmp_path / "sweep", 1, "cpu", stage=2)
     assert r["stage"] == 2 and r["new_task"] == tasks[2] and list(r["sr_earlier"]) == list(tasks[:2])
     assert abs(r["mean_sr"] - (r["sr_new"] + sum(r["sr_earlier"].values())) / 3) < 1e-12
-
-
-def _ewc_lambda_module():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("ewc_lambda", Path(__file__).resolve().parents[1] / "benchmarks"
-                                                  / "ewc_lambda.py")
-    sweep = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(sweep)
-    return sweep
 
 
 def test_ewc_fisher_is_the_mean_squared_per_sample_score(tmp_path):
