@@ -1089,8 +1089,6 @@ def test_the_default_ewc_lambda_is_the_committed_sweeps_choice(tmp_path):
     under the plasticity rule they were run with, the lambda that is StreamConfig's default and that the restarted Go2
     `ewc` run was begun with."""
     import shutil
-    import subprocess
-    import sys
 
     root = Path(__file__).resolve().parents[1]
     for f in (root / "benchmarks" / "results" / "ewc_lambda").glob("lambda-*.json"):
