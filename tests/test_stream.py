@@ -1087,7 +1087,7 @@ def test_ewc_lambda_reaches_the_stream_config():
 def test_the_default_ewc_lambda_is_the_committed_sweeps_choice(tmp_path):
     """The stop-52 sweeps of the first transition (two device calls) merged by `ewc_lambda.py --from-results` choose,
     under the plasticity rule they were run with, the lambda that is StreamConfig's default and that the restarted Go2
-    `ewc` run was begun with."""
+    `ewc` run was begun with; stop 53's sweep of stage 02 chooses it too under the default (mean) rule."""
     import shutil
 
     root = Path(__file__).resolve().parents[1]
@@ -1101,6 +1101,16 @@ def test_the_default_ewc_lambda_is_the_committed_sweeps_choice(tmp_path):
     assert sweep == json.loads((root / "benchmarks" / "results" / "ewc_lambda" / "sweep.json").read_text())
     run = json.loads((GPU_STREAM.parent / "canonical14-ewc-lam0.01-std03-s0" / "state.json").read_text())
     assert run["config"]["ewc_lambda"] == sweep["chosen_lambda"]
+    stage02 = tmp_path / "stage02"  # stop 53's sweep of stage 02, where `finetune` forgets, under the mean rule
+    stage02.mkdir()
+    for f in (root / "benchmarks" / "results" / "ewc_lambda_stage02").glob("lambda-*.json"):
+        shutil.copy(f, stage02)
+    subprocess.run([sys.executable, str(root / "benchmarks" / "ewc_lambda.py"), "--run",
+                    "results/gpu/canonical14-finetune-std03-s0", "--out", str(stage02), "--from-results"],
+                   check=True, capture_output=True)
+    sweep02 = json.loads((stage02 / "sweep.json").read_text())
+    assert sweep02 == json.loads((root / "benchmarks" / "results" / "ewc_lambda_stage02" / "sweep.json").read_text())
+    assert {r["stage"] for r in sweep02["results"]} == {2} and sweep02["chosen_lambda"] == StreamConfig.ewc_lambda
     (tmp_path / "lambda-5.json").write_text(json.dumps({**sweep["results"][0], "lambda": 5.0, "stage": 2}))
     mixed = subprocess.run([sys.executable, str(root / "benchmarks" / "ewc_lambda.py"), "--run", "x", "--out",
                             str(tmp_path), "--from-results"], capture_output=True, text=True)
