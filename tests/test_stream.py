@@ -340,6 +340,20 @@ def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_pat
     assert s.state == json.loads(committed.read_text()) and len(s.state["done"]) >= done
 
 
+def test_the_baseline_pair_script_continues_each_run_with_its_documented_command():
+    """`benchmarks/gpu_baseline_pair.sh`, the one-line device call of the `finetune`/`ewc` pair, passes each run the
+    arguments of the README's resume command for it (which the test above opens on the committed state)."""
+    from conquer_rl.cli import build_parser
+
+    script = (GPU_STREAM.parents[2] / "benchmarks" / "gpu_baseline_pair.sh").read_text()
+    var = dict(re.findall(r'^(SHARED|EWC|FINETUNE)="([^"]+)"$', script, flags=re.M))
+    assert set(var) == {"SHARED", "EWC", "FINETUNE"}
+    for run in ("EWC", "FINETUNE"):
+        name, *own = var[run].split()
+        script_args = build_parser().parse_args(["stream", "--device", "cuda", *own, *var["SHARED"].split()])
+        assert script_args == build_parser().parse_args(readme_stream_args(name).split()), run
+
+
 def test_only_the_method_that_reads_a_setting_refuses_to_resume_over_it(tmp_path):
     """`ewc_lambda` is compared on resume for an `ewc` run only, and only once a penalised stage (01 on) has begun:
     the committed `ewc` run (stage 00 trained: no result depends on lambda yet) takes another lambda and keeps it in
