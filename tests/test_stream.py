@@ -1105,27 +1105,28 @@ def test_the_default_ewc_lambda_is_the_committed_sweeps_choice(tmp_path):
     import shutil
 
     root = Path(__file__).resolve().parents[1]
-    for f in (root / "benchmarks" / "results" / "ewc_lambda").glob("lambda-*.json"):
-        shutil.copy(f, tmp_path)
-    subprocess.run([sys.executable, str(root / "benchmarks" / "ewc_lambda.py"), "--run",
-                    "results/gpu/canonical14-finetune-std03-s0", "--out",
-                    str(tmp_path), "--rule", "plasticity", "--from-results"], check=True, capture_output=True)
-    sweep = json.loads((tmp_path / "sweep.json").read_text())
+    script = str(root / "benchmarks" / "ewc_lambda.py")
+
+    def merged(committed: str, *rule: str) -> dict:
+        """The committed sweep `benchmarks/results/<committed>/`'s lambda-*.json merged afresh (`--from-results`)."""
+        out = tmp_path / committed
+        out.mkdir()
+        for f in (root / "benchmarks" / "results" / committed).glob("lambda-*.json"):
+            shutil.copy(f, out)
+        subprocess.run([sys.executable, script, "--run", "results/gpu/canonical14-finetune-std03-s0", "--out", str(out),
+                        *rule, "--from-results"], check=True, capture_output=True)
+        sweep = json.loads((out / "sweep.json").read_text())
+        assert sweep == json.loads((root / "benchmarks" / "results" / committed / "sweep.json").read_text())
+        return sweep
+
+    sweep = merged("ewc_lambda", "--rule", "plasticity")
     assert len(sweep["results"]) == 7 and sweep["chosen_lambda"] == StreamConfig.ewc_lambda
-    assert sweep == json.loads((root / "benchmarks" / "results" / "ewc_lambda" / "sweep.json").read_text())
     run = json.loads((GPU_STREAM.parent / "canonical14-ewc-lam0.01-std03-s0" / "state.json").read_text())
     assert run["config"]["ewc_lambda"] == sweep["chosen_lambda"]
-    stage02 = tmp_path / "stage02"  # stop 53's sweep of stage 02, where `finetune` forgets, under the mean rule
-    stage02.mkdir()
-    for f in (root / "benchmarks" / "results" / "ewc_lambda_stage02").glob("lambda-*.json"):
-        shutil.copy(f, stage02)
-    subprocess.run([sys.executable, str(root / "benchmarks" / "ewc_lambda.py"), "--run",
-                    "results/gpu/canonical14-finetune-std03-s0", "--out", str(stage02), "--from-results"],
-                   check=True, capture_output=True)
-    sweep02 = json.loads((stage02 / "sweep.json").read_text())
-    assert sweep02 == json.loads((root / "benchmarks" / "results" / "ewc_lambda_stage02" / "sweep.json").read_text())
+    sweep02 = merged("ewc_lambda_stage02")  # stop 53's sweep of stage 02, where `finetune` forgets, under the mean rule
     assert {r["stage"] for r in sweep02["results"]} == {2} and sweep02["chosen_lambda"] == StreamConfig.ewc_lambda
-    (tmp_path / "lambda-5.json").write_text(json.dumps({**sweep["results"][0], "lambda": 5.0, "stage": 2}))
-    mixed = subprocess.run([sys.executable, str(root / "benchmarks" / "ewc_lambda.py"), "--run", "x", "--out",
-                            str(tmp_path), "--from-results"], capture_output=True, text=True)
+    other_transition = {**sweep["results"][0], "lambda": 5.0, "stage": 2}
+    (tmp_path / "ewc_lambda" / "lambda-5.json").write_text(json.dumps(other_transition))
+    mixed = subprocess.run([sys.executable, script, "--run", "x", "--out", str(tmp_path / "ewc_lambda"),
+                            "--from-results"], capture_output=True, text=True)
     assert mixed.returncode == 2 and "sweeps of several transitions" in mixed.stderr

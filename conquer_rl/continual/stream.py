@@ -140,8 +140,9 @@ class StreamConfig:
     embedder: str = "minilm"
     ewc_lambda: float = 0.01
     """`ewc`'s penalty weight on the per-sample Fisher: the choice of `benchmarks/ewc_lambda.py`'s sweep on the Go2
-    stream's first transition under its plasticity rule (stop 52, H200; `benchmarks/results/ewc_lambda/sweep.json`).
-    That transition forgets nothing, so a sweep of stage 02 under the mean-SR rule is to replace it."""
+    stream's first transition under its plasticity rule (stop 52, H200; `benchmarks/results/ewc_lambda/sweep.json`),
+    and again on stage 02, where `finetune` forgets, under the mean-SR rule (stop 53, H200;
+    `benchmarks/results/ewc_lambda_stage02/sweep.json`)."""
     ewc_decay: float = 0.9
     multitask_round: int = 0
     """Iterations per task per round for `multitask` (0: budget // 5)."""
