@@ -275,14 +275,15 @@ def test_a_run_begun_before_a_speed_only_setting_existed_resumes(uninterrupted, 
 GPU_STREAM = Path(__file__).resolve().parents[1] / "results/gpu/canonical14-conquer-s0"
 
 
-def readme_stream_args(name: str) -> str:
-    """The README's resume command of the GPU stream `name`, with the `--device cuda` that gpu_stream.sh adds."""
+def runbook_stream_args(name: str) -> str:
+    """The runbook's resume command of the GPU stream `name` (docs/gpu_runbook.md), with the `--device cuda` that
+    gpu_stream.sh adds."""
     return "stream --device cuda " + re.search(
         rf"`RUNS=\S+ LIMIT=\d+ bash benchmarks/gpu_stream.sh {name} ([^`]+)`",
-        (GPU_STREAM.parents[2] / "README.md").read_text()).group(1)
+        (GPU_STREAM.parents[2] / "docs" / "gpu_runbook.md").read_text()).group(1)
 
 
-GPU_STREAM_ARGS = readme_stream_args("canonical14-conquer-s0")
+GPU_STREAM_ARGS = runbook_stream_args("canonical14-conquer-s0")
 
 
 def test_the_committed_gpu_stream_resumes_with_its_documented_command(tmp_path):
@@ -303,7 +304,7 @@ def test_the_committed_gpu_stream_resumes_with_its_documented_command(tmp_path):
 
 
 def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monkeypatch):
-    """The README's command for the stream started over with `--stage-init-std 0.3` takes the committed stream's
+    """The runbook's command for the stream started over with `--stage-init-std 0.3` takes the committed stream's
     base stage (`--base-from`) on its first device call: the base settings agree, so theta is copied and b read from
     the committed memo, with no training and no simulation."""
     import conquer_rl.continual.stream as stream_mod
@@ -314,7 +315,7 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
 
     monkeypatch.setattr(stream_mod, "train", forbidden)
     monkeypatch.setattr(stream_mod, "evaluate_skill", forbidden)
-    args = build_parser().parse_args(readme_stream_args("canonical14-conquer-std03-s0").split())
+    args = build_parser().parse_args(runbook_stream_args("canonical14-conquer-std03-s0").split())
     assert args.stage_init_std == 0.3
     s = Stream(stream_config(args), tmp_path / "restarted", log=lambda *_: None,
                base_from=GPU_STREAM.parents[2] / args.base_from)
@@ -323,10 +324,10 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
 
 
 @pytest.mark.parametrize("name, method, done", [("canonical14-conquer-std03-s0", "conquer", 15),
-                                                ("canonical14-finetune-std03-s0", "finetune", 4),
-                                                ("canonical14-ewc-lam0.01-std03-s0", "ewc", 1)])
+                                                ("canonical14-finetune-std03-s0", "finetune", 7),
+                                                ("canonical14-ewc-lam0.01-std03-s0", "ewc", 4)])
 def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_path, name, method, done):
-    """The README's command for each GPU stream the device calls continue (`conquer`, finished: base and 14 stages;
+    """The runbook's command for each GPU stream the device calls continue (`conquer`, finished: base and 14 stages;
     its `finetune` baseline, begun) opens its committed state as it is: a changed default would refuse the
     next call as 'another config'."""
     from conquer_rl.cli import build_parser, stream_config
@@ -334,7 +335,7 @@ def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_pat
     committed = GPU_STREAM.parent / name / "state.json"
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "state.json").write_bytes(committed.read_bytes())
-    args = build_parser().parse_args(readme_stream_args(name).split())
+    args = build_parser().parse_args(runbook_stream_args(name).split())
     assert args.method == method
     s = Stream(stream_config(args), tmp_path / "run", log=lambda *_: None)
     assert s.state == json.loads(committed.read_text()) and len(s.state["done"]) >= done
@@ -342,7 +343,7 @@ def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_pat
 
 def test_the_baseline_pair_script_continues_each_run_with_its_documented_command():
     """`benchmarks/gpu_baseline_pair.sh`, the one-line device call of the `finetune`/`ewc` pair, passes each run the
-    arguments of the README's resume command for it (which the test above opens on the committed state)."""
+    arguments of the runbook's resume command for it (which the test above opens on the committed state)."""
     from conquer_rl.cli import build_parser
 
     script = (GPU_STREAM.parents[2] / "benchmarks" / "gpu_baseline_pair.sh").read_text()
@@ -351,7 +352,7 @@ def test_the_baseline_pair_script_continues_each_run_with_its_documented_command
     for run in ("EWC", "FINETUNE"):
         name, *own = var[run].split()
         script_args = build_parser().parse_args(["stream", "--device", "cuda", *own, *var["SHARED"].split()])
-        assert script_args == build_parser().parse_args(readme_stream_args(name).split()), run
+        assert script_args == build_parser().parse_args(runbook_stream_args(name).split()), run
 
 
 def test_only_the_method_that_reads_a_setting_refuses_to_resume_over_it(tmp_path):
@@ -362,7 +363,7 @@ def test_only_the_method_that_reads_a_setting_refuses_to_resume_over_it(tmp_path
     from conquer_rl.cli import build_parser, stream_config
 
     def open_with(name, lam, run):
-        args = build_parser().parse_args(readme_stream_args(name).split() + ["--ewc-lambda", lam])
+        args = build_parser().parse_args(runbook_stream_args(name).split() + ["--ewc-lambda", lam])
         return Stream(stream_config(args), run, log=logs.append)
 
     logs = []
