@@ -328,8 +328,8 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
                                                 ("canonical14-ewc-lam0.01-std03-s0", "ewc", 4)])
 def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_path, name, method, done):
     """The runbook's command for each GPU stream the device calls continue (`conquer`, finished: base and 14 stages;
-    its `finetune` baseline, begun) opens its committed state as it is: a changed default would refuse the
-    next call as 'another config'."""
+    its `finetune` and `ewc` baselines, begun) opens its committed state as it is: a changed default would refuse
+    the next call as 'another config'."""
     from conquer_rl.cli import build_parser, stream_config
 
     committed = GPU_STREAM.parent / name / "state.json"
