@@ -380,3 +380,32 @@ def test_the_backtest_table_quotes_the_committed_backtests():
         quoted = [part.strip().split(" ")[0] for part in embedding_cell.split(" / ")]
         assert quoted == [f"{b['hits']}/{b['total']}" for b in found], f"cpu_streams.md's {queries} row {line!r}"
         assert all(b["facts_hits"] == b["total"] for b in found) == ("100% in all" in facts_cell), facts_cell
+
+
+def test_the_readme_headline_quotes_the_committed_results():
+    """The README's "Results at a glance" quotes the committed runs: the GPU `conquer` stream's metrics, each unfinished
+    baseline's metrics over its finished stages beside `conquer`'s over the same tasks, and the CPU demo table's
+    means. A new stage or a rerun that changes a figure fails here until the README says it."""
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    gpu = ROOT / "results/gpu"
+    conquer = StreamResult.load(gpu / "canonical14-conquer-std03-s0").with_metrics()
+    assert f"| this stream (one seed) | {100 * conquer.final_sr:.1f}% | {100 * conquer.fwt:+.1f}% |" in readme
+    R, b = np.asarray(conquer.R), np.asarray(conquer.b)
+    for name, label in (("canonical14-finetune-std03-s0", "`finetune`"),
+                        ("canonical14-ewc-lam0.01-std03-s0", "`ewc` (lambda 0.01)")):
+        run = StreamResult.load(gpu / name)
+        k = len(run.R)
+        own = np.asarray(run.R)[:, :k]
+        theirs = f"{100 * final_sr(own):.1f}% | {100 * fwt(own, run.b[:k]):+.1f}% | {100 * bwt(own):+.1f}%"
+        ours = f"{100 * final_sr(R[:k, :k]):.1f}%, {100 * fwt(R[:k, :k], b[:k]):+.1f}%, {100 * bwt(R[:k, :k]):.1f}"
+        assert f"| {label} | {k} of {len(run.task_ids)} " in readme, f"the README's {label} row lacks {k} stages"
+        assert f"| {theirs} | {ours} |" in readme, f"the README's {label} row lacks {theirs} | {ours}"
+    with open(ROOT / "results/cpu/point-mini-stop53/report/main_results.csv") as f:
+        demo = {r["method"]: r for r in csv.DictReader(f)}
+    assert f"seeds 0-{int(demo['conquer']['n']) - 1} (`results/cpu/point-mini-stop53/`)" in readme
+    for method, label in (("conquer", "Conquer"), ("ewc", "EWC"), ("finetune", "Fine-tune")):
+        r = demo[method]
+        assert f"{label} {float(r['final_sr_mean']):.1f} ± {float(r['final_sr_std']):.1f}%" in readme, label
+    for method, label in (("multihead", "Multihead"), ("scratch", "Scratch"), ("random", "Random"),
+                          ("multitask", "Multitask")):
+        assert f"{label} {float(demo[method]['final_sr_mean']):.1f}" in readme, label
