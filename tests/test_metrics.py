@@ -390,14 +390,14 @@ def test_the_readme_headline_quotes_the_committed_results():
     gpu = ROOT / "results/gpu"
     conquer = StreamResult.load(gpu / "canonical14-conquer-std03-s0").with_metrics()
     assert f"| this stream (one seed) | {100 * conquer.final_sr:.1f}% | {100 * conquer.fwt:+.1f}% |" in readme
-    R, b = np.asarray(conquer.R), np.asarray(conquer.b)
     for name, label in (("canonical14-finetune-std03-s0", "`finetune`"),
                         ("canonical14-ewc-lam0.01-std03-s0", "`ewc` (lambda 0.01)")):
         run = StreamResult.load(gpu / name)
         k = len(run.R)
-        own = np.asarray(run.R)[:, :k]
-        theirs = f"{100 * final_sr(own):.1f}% | {100 * fwt(own, run.b[:k]):+.1f}% | {100 * bwt(own):+.1f}%"
-        ours = f"{100 * final_sr(R[:k, :k]):.1f}%, {100 * fwt(R[:k, :k], b[:k]):+.1f}%, {100 * bwt(R[:k, :k]):.1f}"
+        own, same_tasks = prefix_metrics(run.R, run.b), prefix_metrics(conquer.R[:k], conquer.b)
+        theirs = f"{100 * own['final_sr']:.1f}% | {100 * own['fwt']:+.1f}% | {100 * own['bwt']:+.1f}%"
+        ours = (f"{100 * same_tasks['final_sr']:.1f}%, {100 * same_tasks['fwt']:+.1f}%, "
+                f"{100 * same_tasks['bwt']:.1f}")
         assert f"| {label} | {k} of {len(run.task_ids)} " in readme, f"the README's {label} row lacks {k} stages"
         assert f"| {theirs} | {ours} |" in readme, f"the README's {label} row lacks {theirs} | {ours}"
     with open(ROOT / "results/cpu/point-mini-stop53/report/main_results.csv") as f:
