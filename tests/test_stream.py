@@ -324,8 +324,8 @@ def test_the_restarted_gpu_stream_takes_the_committed_base_stage(tmp_path, monke
 
 
 @pytest.mark.parametrize("name, method, done", [("canonical14-conquer-std03-s0", "conquer", 15),
-                                                ("canonical14-finetune-std03-s0", "finetune", 7),
-                                                ("canonical14-ewc-lam0.01-std03-s0", "ewc", 4)])
+                                                ("canonical14-finetune-std03-s0", "finetune", 8),
+                                                ("canonical14-ewc-lam0.01-std03-s0", "ewc", 5)])
 def test_the_restarted_gpu_streams_resume_with_their_documented_commands(tmp_path, name, method, done):
     """The runbook's command for each GPU stream the device calls continue (`conquer`, finished: base and 14 stages;
     its `finetune` and `ewc` baselines, begun) opens its committed state as it is: a changed default would refuse
