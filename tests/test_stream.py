@@ -355,6 +355,23 @@ def test_the_baseline_pair_script_continues_each_run_with_its_documented_command
         assert script_args == build_parser().parse_args(runbook_stream_args(name).split()), run
 
 
+def test_the_baseline_pair_script_saves_the_kernel_cache_once_after_both_runs(tmp_path):
+    """With KCACHE=save, `gpu_baseline_pair.sh` saves the machine's kernel cache once, after both runs have ended,
+    and neither run saves it itself (two saves would write the same $OUT/kcache.* at once)."""
+    script = GPU_STREAM.parents[2] / "benchmarks" / "gpu_baseline_pair.sh"
+    (tmp_path / "benchmarks").mkdir()
+    calls = tmp_path / "calls"
+    (tmp_path / "benchmarks" / "gpu_stream.sh").write_text(
+        f'sleep 0.2; echo "stream $1 KCACHE=${{KCACHE:-}}" >> {calls}\n')
+    (tmp_path / "benchmarks" / "device_cache.sh").write_text(f'echo "cache $1" >> {calls}\n')
+    env = {**os.environ, "KCACHE": "save", "RUNS": str(tmp_path / "runs"), "OUT": str(tmp_path)}
+    subprocess.run(["bash", str(script)], cwd=tmp_path, env=env, check=True, capture_output=True)
+    lines = calls.read_text().splitlines()
+    assert sorted(lines[:2]) == ["stream canonical14-ewc-lam0.01-std03-s0 KCACHE=",
+                                 "stream canonical14-finetune-std03-s0 KCACHE="], lines
+    assert lines[2:] == ["cache save"], lines
+
+
 def test_only_the_method_that_reads_a_setting_refuses_to_resume_over_it(tmp_path):
     """`ewc_lambda` is compared on resume for an `ewc` run only, and only once a penalised stage (01 on) has begun:
     the committed `ewc` run (stage 00 trained: no result depends on lambda yet) takes another lambda and keeps it in
