@@ -270,7 +270,18 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, log=print, regularize
         _save_outputs(out, cfg, actor, critic, parent, summary, copy_backbone)
     elif rank == 0 and not summary["evaluations"] and cfg.eval_episodes > 0:  # resumed after the last iteration
         _finish_summary(summary, summary["wall_s"])
+    _leave_process_group(world)
     return summary
+
+
+def _leave_process_group(world: int) -> None:
+    """The ranks end together: rank 0 evaluates and saves after the last chunk while the others are done, and a gloo
+    rank that exits with its process group alive can abort ("terminate called without an active exception",
+    SIGABRT; 3 of 24 runs of the gloo scaling test and one CI clone at stop 55), which torchrun reports as a failed
+    run."""
+    if world > 1 and torch.distributed.is_initialized():
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
 
 
 def config_changes(old: dict, now: dict, keys=None) -> dict:

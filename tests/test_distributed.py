@@ -83,10 +83,11 @@ def test_train_scaling_runs_conquer_train_data_parallel_over_gloo(tmp_path):
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "train_scaling.py"
     out = tmp_path / "scaling"
-    subprocess.run([sys.executable, str(path), "--task", "1d-cube-flat-point-mini", "--gpus", "1", "2",
-                    str(max(4, (os.cpu_count() or 1) + 1)), "--iterations", "4", "--eval-every", "4",
-                    "--eval-episodes", "4", "--num-envs", "8", "--device", "cpu", "--out", str(out)],
-                   check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    done = subprocess.run([sys.executable, str(path), "--task", "1d-cube-flat-point-mini", "--gpus", "1", "2",
+                           str(max(4, (os.cpu_count() or 1) + 1)), "--iterations", "4", "--eval-every", "4",
+                           "--eval-episodes", "4", "--num-envs", "8", "--device", "cpu", "--out", str(out)],
+                          capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0, f"exit {done.returncode}:\n{done.stdout[-3000:]}\n{done.stderr[-6000:]}"
     rec = json.loads((out / "scaling.json").read_text())
     one, two = rec["results"]
     assert (one["gpus"], two["gpus"]) == (1, 2) and one["efficiency"] == 1.0
