@@ -97,3 +97,36 @@ def test_train_scaling_runs_conquer_train_data_parallel_over_gloo(tmp_path):
     assert [p["env_steps"] for p in one["sr_curve"]] == [p["env_steps"] for p in two["sr_curve"]] == [1536]
     assert rec["not_run"][0]["gpus"] > (os.cpu_count() or 1) and rec["card"].startswith("cpu")
     assert json.loads((out / "runs" / "gpus-2" / "summary.json").read_text())["gpus"] == 2
+
+
+_EARLY_EXIT_RANK = """
+import time, torch, torch.distributed as dist
+from conquer_rl.train import _leave_process_group
+dist.init_process_group("gloo")
+x = torch.ones(1000)
+for _ in range(20):
+    dist.all_reduce(x)
+if dist.get_rank() == 0:  # rank 0 still busy (in `train`: evaluating and saving) while rank 1 is done
+    time.sleep(1.0)
+_leave_process_group(dist.get_world_size())
+assert not dist.is_initialized()
+"""
+
+
+def test_ranks_that_end_apart_leave_the_process_group_cleanly(tmp_path):
+    """A gloo rank that exits while another still works, with its process group alive, aborts ("terminate called
+    without an active exception", exit -6) in about 5 of 12 such 2-rank runs on this 2-core machine (stop 56, this
+    script without `_leave_process_group`). `train` ends with it: each rank leaves the group, and 3 runs exit 0."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "early_exit.py"
+    script.write_text(_EARLY_EXIT_RANK)
+    for i in range(3):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+                               "--master-addr", "127.0.0.1", "--master-port", str(port), str(script)],
+                              capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        assert done.returncode == 0, f"run {i}: exit {done.returncode}\n{done.stderr[-3000:]}"
