@@ -15,7 +15,11 @@
 set -euo pipefail
 DW="$(pwd)/.device-wheels"; BLOBS=${1:-$DW/blobs}
 tree=$(git ls-files -co --exclude-standard -z | du -cb --files0-from=- | tail -1 | cut -f1)
-PART_BYTES=${PART_BYTES:-$(( 64 * 1048576 - tree - ${HEADROOM:-6000000} ))}
+room=$(( 64 * 1048576 - tree - ${HEADROOM:-6000000} ))
+[ -n "${PART_BYTES:-}" ] || [ "$room" -ge 4000000 ] || {  # the full tree (results/ included) leaves none since stop 51
+  echo "the working tree is $tree bytes: a part would get $room of the 64 MiB a call carries;" \
+       "cut the parts on the slim tree: bash benchmarks/device_tree.sh slim && bash $0 $BLOBS" >&2; exit 1; }
+PART_BYTES=${PART_BYTES:-$room}
 T=$(mktemp -d)
 order=(site.tar.xz); kinds=(site)
 if ls "$DW"/kc/kcache.* >/dev/null 2>&1; then  # one blob of the cache's parts, installed right after the site

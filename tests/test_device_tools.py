@@ -278,6 +278,40 @@ def test_device_tree_slims_to_the_kept_results_and_back(tmp_path):
     assert (repo / "results/gpu/b/big.bin").read_text() == "b" * 999 and (repo / "results/cpu/c.json").exists()
 
 
+def test_device_parts_cut_the_blobs_end_to_end_and_refuse_a_tree_that_leaves_no_room(tmp_path):
+    """`benchmarks/device_parts.sh` lays the packed blobs end to end into equal parts q1..qN, each with the manifest
+    and its stage script; on a working tree too large to carry a part beside it (the full tree with results/ since
+    stop 51: 66.8 MB at stop 56) it refuses, names the slim tree, and leaves the parts it had."""
+    repo = tmp_path / "repo"
+    blobs = repo / ".device-wheels" / "blobs"
+    blobs.mkdir(parents=True)
+    (repo / ".gitignore").write_text(".device-wheels/\n")
+    (repo / "code.py").write_text("x = 1\n")
+    data = {name: os.urandom(n) for name, n in
+            [("site.tar.xz", 3000), ("warp-clang.so.xz", 2000), ("minilm.tar.xz", 1000)]}
+    for name, b in data.items():
+        (blobs / name).write_bytes(b)
+    subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
+    script = str(ROOT / "benchmarks" / "device_parts.sh")
+    subprocess.run(["bash", script], cwd=repo, check=True, capture_output=True, env={**os.environ, "PART_BYTES": "2500"})
+    dw = repo / ".device-wheels"
+    parts = [sorted((dw / f"q{i}").glob("part.*")) for i in (1, 2, 3)]
+    assert [len(p) for p in parts] == [1, 1, 1] and not (dw / "q4").exists()
+    assert [p[0].stat().st_size for p in parts] == [2000, 2000, 2000]
+    assert b"".join(p[0].read_bytes() for p in parts) == b"".join(data.values())
+    import json
+
+    manifest = json.loads((dw / "q3" / "manifest.json").read_text())
+    assert manifest["parts"] == 3 and [b["name"] for b in manifest["blobs"]] == list(data)
+    assert (dw / "q2" / "stage.sh").read_text().startswith("#!/usr/bin/env bash")
+
+    with open(repo / "results.bin", "wb") as f:  # an untracked 66 MB file: the tree leaves a part nothing
+        f.truncate(66 * 1048576)
+    done = subprocess.run(["bash", script], cwd=repo, capture_output=True, text=True)
+    assert done.returncode == 1 and "bash benchmarks/device_tree.sh slim" in done.stderr, done.stderr
+    assert b"".join(sorted((dw / f"q{i}").glob("part.*"))[0].read_bytes() for i in (1, 2, 3)) == b"".join(data.values())
+
+
 def test_stream_it_times_splits_the_log_by_call_and_stage(tmp_path):
     """`benchmarks/stream_it_times.py`: each `[stream] stage` line opens a stretch (one call's training of one
     stage); a stretch without iterations (a call that only evaluated) gives no record; the packed log reads alike."""
