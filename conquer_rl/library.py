@@ -294,10 +294,6 @@ class SkillLibrary:
         self._index = index
         self._entries = entries
 
-    def reload(self, verify: bool = True) -> None:
-        """Re-read the index and descriptors from disk (another process may have written)."""
-        self._load(verify=verify)
-
     def entries(self) -> list[SkillEntry]:
         return list(self._entries.values())
 
@@ -378,10 +374,6 @@ class SkillLibrary:
             raise LibraryError(f"no entry of {self.path} has facts {where}; entries have "
                                f"{sorted({json.dumps(e.facts, sort_keys=True) for e in self.entries()})}")
         return ranked[0]
-
-    def retrieve_text(self, embedder, text: str, where: dict | None = None) -> tuple[SkillEntry, float]:
-        self._check_embedder(embedder)
-        return self.retrieve(embedder.embed([text])[0], where)
 
     def _check_embedder(self, embedder) -> None:
         if embedder.name != self.embedder_name:

@@ -44,9 +44,6 @@ class Embodiment:
         """Flat per-robot observation size: 265 / 290 / 315 / 340 for 1-4 Go2."""
         return self.self_dim + (num_robots - 1) * self.ally_dim + self.goal_dim
 
-    def token_dims(self) -> dict[str, int]:
-        return {"self": self.self_dim, "ally": self.ally_dim, "goal": self.goal_dim, "action": self.action_dim}
-
 
 GO2 = Embodiment(
     name="go2", action_dim=12,
