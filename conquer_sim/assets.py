@@ -29,7 +29,6 @@ GO2_JOINT_NAMES: tuple[str, ...] = tuple(go2_params.JOINT_NAMES)
 """Isaac Lab's joint order of the Go2 (the order of actions and joint observations)."""
 GO2_DEFAULT_JOINT_POS = np.array([go2_params.DEFAULT_JOINT_POS[n] for n in GO2_JOINT_NAMES], dtype=np.float32)
 """Default standing pose (rad) in `GO2_JOINT_NAMES` order."""
-GO2_BODIES_PER_ROBOT = 13
 GO2_STAND_HEIGHT = 0.40
 """Spawn height (m) of the base above the terrain, as Isaac Lab's Go2 init_state."""
 

@@ -33,7 +33,6 @@ SHAPES = ("cube", "cuboid", "tri_prism")
 TERRAINS = ("flat", "rough")
 SHAPE_WORDS = {"cube": "cube", "cuboid": "cuboid", "tri_prism": "triangular-prism"}
 COUNT_WORDS = {1: "One", 2: "Two", 3: "Three", 4: "Four"}
-DEFAULT_VIEWS = ("side oblique view", "top bird's-eye view")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
