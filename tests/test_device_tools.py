@@ -3,6 +3,7 @@ saved on a device machine, and a stream's device call (with a stand-in interpret
 next call needs."""
 
 import io
+import json
 import os
 import pathlib
 import subprocess
@@ -223,8 +224,6 @@ def test_compact_stream_drops_the_backups_a_resumed_baseline_stage_takes_again(t
     equals `ewc.safetensors` (the stage has not folded its own Fisher in), and the no-library marker backup goes;
     the resumed stage then takes the same backup again, so a kill after the fold still restores it. A backup that
     differs (the fold happened) stays."""
-    import json
-
     import compact_stream
 
     from conquer_rl.continual.stream import Stream
@@ -299,8 +298,6 @@ def test_device_parts_cut_the_blobs_end_to_end_and_refuse_a_tree_that_leaves_no_
     assert [len(p) for p in parts] == [1, 1, 1] and not (dw / "q4").exists()
     assert [p[0].stat().st_size for p in parts] == [2000, 2000, 2000]
     assert b"".join(p[0].read_bytes() for p in parts) == b"".join(data.values())
-    import json
-
     manifest = json.loads((dw / "q3" / "manifest.json").read_text())
     assert manifest["parts"] == 3 and [b["name"] for b in manifest["blobs"]] == list(data)
     assert (dw / "q2" / "stage.sh").read_text().startswith("#!/usr/bin/env bash")

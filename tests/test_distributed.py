@@ -2,7 +2,6 @@
 what one process computes on the whole batch."""
 
 import os
-import socket
 from pathlib import Path
 
 import torch
@@ -47,9 +46,7 @@ def _worker(rank, port, out):
 
 
 def test_two_process_gradients_equal_one_process(tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = load_benchmark("train_scaling").free_port()
     out = str(tmp_path / "grads.pt")
     mp.spawn(_worker, args=(port, out), nprocs=2, join=True)
     reduced = torch.load(out, weights_only=True)
@@ -122,11 +119,9 @@ def test_ranks_that_end_apart_leave_the_process_group_cleanly(tmp_path):
 
     script = tmp_path / "early_exit.py"
     script.write_text(_EARLY_EXIT_RANK)
+    free_port = load_benchmark("train_scaling").free_port
     for i in range(3):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
         done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
-                               "--master-addr", "127.0.0.1", "--master-port", str(port), str(script)],
+                               "--master-addr", "127.0.0.1", "--master-port", str(free_port()), str(script)],
                               capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
         assert done.returncode == 0, f"run {i}: exit {done.returncode}\n{done.stderr[-3000:]}"
