@@ -2,9 +2,11 @@
 # Cut the device machine's packed packages (from benchmarks/device_stage.sh: site.tar.xz, warp-clang.so.xz,
 # minilm.tar.xz in BLOBS), and the kernel cache of an earlier machine if .device-wheels/kc holds one (kcache.* from
 # `KCACHE=save`, benchmarks/device_cache.sh), laid end to end into equal parts .device-wheels/q1..qN. A device call
-# carries one part plus the working tree, and the two must stay under 64 MiB, so a part gets what the tree leaves
-# (64 MiB - tree - HEADROOM, 6 MB by default for the results that one session commits into the tree): rerun this
-# script when the tree has grown (gpu_stream.sh results) or a new kernel cache came back.
+# carries one part plus the working tree, and the two must stay under 64 MiB. The staging calls go from the slim tree
+# (benchmarks/device_tree.sh slim: the working tree less results/), so a part gets what that tree leaves
+# (64 MiB - tree less results/ - HEADROOM, 6 MB by default for the results that one session commits into the tree),
+# the same parts on the full tree or the slim one: rerun this script when the code has grown or a new kernel cache
+# came back.
 #   bash benchmarks/device_parts.sh [BLOBS]      (default .device-wheels/blobs; PART_BYTES=... fixes the size)
 # PHYSICS_ONLY=1 leaves the MiniLM embedder out (physics benchmarks need none): with HEADROOM=1000000 the site,
 # kernel cache and CPU JIT cut into three parts, so the benchmark rides on the third call (a stream needs all five).
@@ -14,11 +16,12 @@
 # Warp's CPU JIT (scenes with several robots need it) and the MiniLM embedder (streams need it) by the parts after.
 set -euo pipefail
 DW="$(pwd)/.device-wheels"; BLOBS=${1:-$DW/blobs}
-tree=$(git ls-files -co --exclude-standard -z | du -cb --files0-from=- | tail -1 | cut -f1)
+tree=$(git ls-files -co --exclude-standard -z -- ':!results' | du -cb --files0-from=- | tail -1 | cut -f1)
 room=$(( 64 * 1048576 - tree - ${HEADROOM:-6000000} ))
-[ -n "${PART_BYTES:-}" ] || [ "$room" -ge 4000000 ] || {  # the full tree (results/ included) leaves none since stop 51
-  echo "the working tree is $tree bytes: a part would get $room of the 64 MiB a call carries;" \
-       "cut the parts on the slim tree: bash benchmarks/device_tree.sh slim && bash $0 $BLOBS" >&2; exit 1; }
+[ -n "${PART_BYTES:-}" ] || [ "$room" -ge 4000000 ] || {
+  echo "the working tree less results/ (what a staging call carries from bash benchmarks/device_tree.sh slim) is" \
+       "$tree bytes: a part would get $room of the 64 MiB a call carries; shrink the tree or set PART_BYTES" >&2
+  exit 1; }
 PART_BYTES=${PART_BYTES:-$room}
 T=$(mktemp -d)
 order=(site.tar.xz); kinds=(site)
@@ -32,7 +35,7 @@ order+=(warp-clang.so.xz); kinds+=(warp-clang)
 [ "${PHYSICS_ONLY:-0}" = 1 ] || { order+=(minilm.tar.xz); kinds+=(tree); }
 total=0; for b in "${order[@]}"; do total=$((total + $(stat -c %s "$BLOBS/$b"))); done
 N=$(( (total + PART_BYTES - 1) / PART_BYTES )); size=$(( (total + N - 1) / N ))
-echo "tree $tree bytes: $N parts of $size bytes"
+echo "tree less results/ $tree bytes: $N parts of $size bytes"
 rm -rf "$DW"/q*
 ( cd "$BLOBS" && cat "${order[@]}" ) | ( cd "$T" && split -b "$size" -d -a 2 - part. )
 python3 - "$T/manifest.json" "$N" "$total" "$BLOBS" "${order[*]}" "${kinds[*]}" <<'PY'

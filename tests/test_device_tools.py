@@ -279,8 +279,9 @@ def test_device_tree_slims_to_the_kept_results_and_back(tmp_path):
 
 def test_device_parts_cut_the_blobs_end_to_end_and_refuse_a_tree_that_leaves_no_room(tmp_path):
     """`benchmarks/device_parts.sh` lays the packed blobs end to end into equal parts q1..qN, each with the manifest
-    and its stage script; on a working tree too large to carry a part beside it (the full tree with results/ since
-    stop 51: 66.8 MB at stop 56) it refuses, names the slim tree, and leaves the parts it had."""
+    and its stage script; on a tree too large to carry a part beside it, it refuses, names the slim tree, and leaves
+    the parts it had. results/ does not count: the staging calls carry the slim tree, which holds it back (the full
+    tree with results/ was 66.8 MB at stop 56, and cutting there once failed with a negative part size)."""
     repo = tmp_path / "repo"
     blobs = repo / ".device-wheels" / "blobs"
     blobs.mkdir(parents=True)
@@ -307,6 +308,12 @@ def test_device_parts_cut_the_blobs_end_to_end_and_refuse_a_tree_that_leaves_no_
     done = subprocess.run(["bash", script], cwd=repo, capture_output=True, text=True)
     assert done.returncode == 1 and "bash benchmarks/device_tree.sh slim" in done.stderr, done.stderr
     assert b"".join(sorted((dw / f"q{i}").glob("part.*"))[0].read_bytes() for i in (1, 2, 3)) == b"".join(data.values())
+
+    (repo / "results").mkdir()
+    (repo / "results.bin").rename(repo / "results" / "run.bin")  # the same 66 MB, now under results/
+    subprocess.run(["bash", script], cwd=repo, check=True, capture_output=True)
+    assert sorted(p.name for p in dw.glob("q*")) == ["q1"]  # one part of the 64 MiB less the code and the headroom
+    assert b"".join(p.read_bytes() for p in sorted((dw / "q1").glob("part.*"))) == b"".join(data.values())
 
 
 def test_stream_it_times_splits_the_log_by_call_and_stage(tmp_path):
